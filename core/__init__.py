@@ -1,0 +1,1 @@
+"""bpy-free core of Voice2Face: audio, features, template head and rig, models, training."""
