@@ -1,0 +1,157 @@
+"""Decode speech into the one format the rest of Voice2Face reads: float32 mono at 16 kHz.
+
+Loudness is deliberately left alone (it drives how far the jaw opens); the signal is only
+made mono, resampled, DC-free and clipped to [-1, 1]. Every way in (file, packed bytes,
+samples in memory) runs the same `validate`, so errors read the same wherever they start.
+"""
+from __future__ import annotations
+
+import io
+import os
+import tempfile
+
+import numpy as np
+import soundfile as sf
+
+SAMPLE_RATE = 16000
+MIN_SECONDS = 0.2
+MAX_SECONDS = 30 * 60.0
+SILENCE_PEAK = 10 ** (-60 / 20)  # -60 dBFS: below this there is nothing to lip-sync
+
+
+class AudioError(ValueError):
+    """Audio that Voice2Face cannot use; the message names the source and what to do."""
+
+
+def load_audio(path: str | os.PathLike, max_seconds: float = MAX_SECONDS) -> np.ndarray:
+    """Decode a sound file to float32 mono 16 kHz, via soundfile or, inside Blender, `aud`."""
+    source = os.fspath(path)
+    if os.path.isdir(source):
+        raise AudioError(f"'{source}' is a folder, not a sound file. Choose the sound file itself.")
+    if not os.path.isfile(source):
+        raise AudioError(f"Audio file '{source}' does not exist. Check the path or re-link the sound.")
+    if os.path.getsize(source) == 0:
+        raise AudioError(f"Audio file '{source}' is empty (0 bytes). Re-export or re-link the sound.")
+    try:
+        samples, rate = _read_soundfile(source, max_seconds)
+    except sf.SoundFileError as err:
+        samples, rate = _read_with_aud(source, source, max_seconds, err)
+    return _normalize(samples, rate, source, max_seconds)
+
+
+def decode_bytes(data: bytes, source: str = "packed sound", max_seconds: float = MAX_SECONDS) -> np.ndarray:
+    """Decode an encoded file held in memory (a packed sound) to float32 mono 16 kHz."""
+    if not data:
+        raise AudioError(f"'{source}' is empty. Re-pack or re-link the sound.")
+    try:
+        samples, rate = _read_soundfile(io.BytesIO(data), max_seconds, source)
+    except sf.SoundFileError as err:
+        samples, rate = _read_bytes_with_aud(data, source, max_seconds, err)
+    return _normalize(samples, rate, source, max_seconds)
+
+
+def from_samples(
+    samples: np.ndarray, rate: int, source: str = "audio samples", max_seconds: float = MAX_SECONDS
+) -> np.ndarray:
+    """Normalize samples already in memory, shaped (n,) or (n, channels), to float32 mono 16 kHz."""
+    if rate <= 0:
+        raise AudioError(f"'{source}' has sample rate {rate}; it must be positive.")
+    return _normalize(np.asarray(samples), int(rate), source, max_seconds)
+
+
+def validate(
+    samples: np.ndarray, source: str, rate: int = SAMPLE_RATE, max_seconds: float = MAX_SECONDS
+) -> None:
+    """Raise AudioError unless mono `samples` are finite speech of usable length and level."""
+    if samples.size == 0:
+        raise AudioError(f"'{source}' contains no audio samples. Choose a sound with speech in it.")
+    if not np.all(np.isfinite(samples)):
+        raise AudioError(f"'{source}' contains NaN or infinite samples; the file is damaged. Re-export it.")
+    _check_duration(samples.shape[0] / rate, source, max_seconds)
+    peak = float(np.max(np.abs(samples - samples.mean())))
+    if peak < SILENCE_PEAK:
+        raise AudioError(
+            f"'{source}' contains only silence (peak {_dbfs(peak)} dBFS). "
+            "Check that the right sound is chosen and that it is not muted."
+        )
+
+
+def _check_duration(seconds: float, source: str, max_seconds: float) -> None:
+    """Length limits, also used before decoding a long file in full."""
+    if seconds < MIN_SECONDS:
+        raise AudioError(
+            f"'{source}' is {seconds:.2f} s long; Voice2Face needs at least {MIN_SECONDS} s of speech."
+        )
+    if seconds > max_seconds:
+        raise AudioError(
+            f"'{source}' is {seconds / 60:.1f} minutes long; the limit is {max_seconds / 60:.0f} minutes. "
+            "Split the line into shorter clips or use the batch tool."
+        )
+
+
+def _dbfs(peak: float) -> str:
+    return "-inf" if peak <= 0 else f"{20 * np.log10(peak):.0f}"
+
+
+def _read_soundfile(file, max_seconds: float, source: str | None = None) -> tuple[np.ndarray, int]:
+    """Read with soundfile, refusing over-long audio before decoding all of it."""
+    with sf.SoundFile(file) as f:
+        if f.frames > 0:
+            _check_duration(f.frames / f.samplerate, source or os.fspath(file), max_seconds)
+        return f.read(dtype="float32", always_2d=True), f.samplerate
+
+
+def _read_with_aud(path: str, source: str, max_seconds: float, cause: Exception) -> tuple[np.ndarray, int]:
+    """Fall back on Blender's decoder (ffmpeg: aac, mp4, mkv, ...) when running inside Blender.
+
+    Channels are read as they are and averaged by `_normalize`: aud's own `rechannel(1)` sums
+    stereo, which would make the same line twice as loud as from soundfile.
+    """
+    try:
+        import aud
+    except ImportError:
+        raise AudioError(
+            f"Cannot read '{source}': {_reason(cause)} It is corrupt or in a format only Blender decodes; "
+            "convert it to WAV or FLAC, or run inside Blender."
+        ) from cause
+    sound = aud.Sound(path)
+    try:
+        rate, _ = sound.specs  # probe first: data() on an unreadable file aborts the whole process
+        length = sound.length
+    except aud.error as err:
+        raise AudioError(f"Cannot read '{source}': it is corrupt or not audio ({err}). Re-export it.") from err
+    if length > 0:
+        _check_duration(length / rate, source, max_seconds)
+    return np.asarray(sound.data(), dtype=np.float32), int(rate)
+
+
+def _reason(err: Exception) -> str:
+    """libsndfile's own words ("Format not recognised."), without the path it repeats."""
+    return getattr(err, "error_string", None) or str(err)
+
+
+def _read_bytes_with_aud(data: bytes, source: str, max_seconds: float, cause: Exception) -> tuple[np.ndarray, int]:
+    """`aud` only decodes files, so packed bytes soundfile rejects go through a temporary one."""
+    fd, tmp = tempfile.mkstemp(prefix="v2f-packed-")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        return _read_with_aud(tmp, source, max_seconds, cause)
+    finally:
+        os.remove(tmp)
+
+
+def _normalize(samples: np.ndarray, rate: int, source: str, max_seconds: float) -> np.ndarray:
+    """Mono (mean of channels), validated, 16 kHz, DC removed, clipped."""
+    mono = samples.astype(np.float32, copy=False)
+    if mono.ndim == 2:
+        mono = mono.mean(axis=1)
+    elif mono.ndim != 1:
+        raise AudioError(f"'{source}' has shape {samples.shape}; expected (samples,) or (samples, channels).")
+    validate(mono, source, rate, max_seconds)
+    if rate != SAMPLE_RATE:
+        import librosa  # only needed here; keeps importing this module cheap
+
+        mono = librosa.resample(mono, orig_sr=rate, target_sr=SAMPLE_RATE, res_type="soxr_hq")
+    mono = mono - mono.mean()
+    return np.clip(mono, -1.0, 1.0).astype(np.float32, copy=False)
