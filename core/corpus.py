@@ -1,12 +1,23 @@
 """The procedural performance corpus: TTS speech with exact phone timings -> rig curves.
 
-    python -m voice2face.core.corpus --out DIR --minutes M [--engine festival] [--seed S] [--jobs 2]
+    python -m voice2face.core.corpus --out DIR --minutes M [--engines festival,espeak]
+                                     [--augment-share 0.6] [--seed S] [--jobs 2]
 
-Sentences are generated from a small vocabulary rich in lip and tongue consonants, synthesized by
-festival (one process per batch of utterances, `--jobs` processes in parallel) with exact phone
-end times from `utt.save.segs`, and turned into face/tongue curves by `performance.perform` with a
-per-speaker Style. A speaker is a (voice, pitch, rate) setting. Whole speakers are held out for
-validation. Resumable: finished utterances (wav + npz) are skipped; files are written atomically.
+Engines (flite is never used: its voices are the held-out test set):
+- festival: kal_diphone, ked_diphone (pitch via int_lr_params, rate via Duration_Stretch) and the
+  female cmu_us_slt_arctic_hts (rate via the HTS engine's "-r", pitch by a sox pitch shift), exact
+  phone end times from `utt.save.segs`; one festival process per batch of utterances.
+- espeak: espeak-ng through libespeak-ng's C API (core/espeak.py) in English, German, Spanish,
+  French, Dutch, Italian and Portuguese with voice variants, rate, pitch and pitch range; exact
+  phone starts from its phoneme events, stop closures moved onto the stops, padded with silence.
+
+English sentences come from a small vocabulary rich in lip and tongue consonants, other languages
+from small word lists. The performance (`performance.perform`, a per-speaker Style, the clean
+audio's loudness) is computed from the clean audio; then a share of utterances gets recording
+conditions (`augment.augment`: EQ, band-limit, reverb, noise, gain; timings unchanged), and that
+is the wav written (the npz's `augment` holds its parameters as json, "{}" when clean). A speaker
+is a (voice, variant, pitch, rate) setting. Whole speakers are held out for validation.
+Resumable: finished utterances (wav + npz) are skipped; files are written atomically.
 """
 from __future__ import annotations
 
@@ -26,17 +37,25 @@ from pathlib import Path
 import numpy as np
 import soundfile as sf
 
+from . import augment as aug
+from . import espeak
 from . import phonemes as ph
 from .channels import FACE_CHANNELS, FPS, TONGUE_CHANNELS
 from .performance import Segment, Style, degrade_silver, frame_loudness, perform
 
 SR = 16000
-VOICES = ("kal_diphone", "ked_diphone")
+ENGINES = ("festival", "espeak")
+VOICES = ("kal_diphone", "ked_diphone", "cmu_us_slt_arctic_hts")  # festival
+HTS_VOICES = frozenset({"cmu_us_slt_arctic_hts"})
 SPEAKERS_PER_VOICE = 8
 NEUTRAL_SLOTS = (0, 3, 6)  # per voice: these speakers speak with the neutral style
 VAL_SLOTS = (6, 7)  # per voice: held out (one neutral, one styled)
+# espeak-ng: (voice, speakers); the last slot of each voice is a held-out neutral speaker, and
+# voices with 6 speakers also hold out slot 4 (styled); slot 0 is the voice's default setting
+ESPEAK_VOICES = (("en", 6), ("en-us", 6), ("de", 4), ("es", 4), ("fr", 4), ("nl", 4), ("it", 4), ("pt", 4))
 SILVER_SHARE = 0.2  # share of training utterances degraded to the silver tier
-BATCH = 24  # utterances per festival process
+AUGMENT_SHARE = 0.6  # share of utterances (train and val) with augmented recording conditions
+BATCH = 24  # utterances per synthesis process
 
 # ---------------------------------------------------------------------------- sentences
 _DET = "the a my your his her our this that some every one two five seven".split()
@@ -118,37 +137,87 @@ def make_sentence(rng: np.random.Generator) -> str:
 # ---------------------------------------------------------------------------- speakers
 @dataclass(frozen=True)
 class Speaker:
-    """One (voice, pitch, rate) setting with its articulation style."""
+    """One (voice, variant, pitch, rate) setting with its articulation style."""
 
     name: str
-    voice: str
-    f0_mean: float
+    voice: str  # festival voice, or espeak voice name with its variant ("de+m3")
+    f0_mean: float  # festival diphone voices
     f0_std: float
-    stretch: float  # festival Duration_Stretch (>1 is slower)
+    stretch: float  # festival Duration_Stretch / 1 over the HTS "-r" (>1 is slower)
     style: Style
     neutral: bool
     split: str  # "train" or "val"
+    engine: str = "festival"
+    lang: str = "en"
+    semitones: float = 0.0  # HTS voice: sox pitch shift after synthesis
+    rate: int = 175  # espeak words per minute
+    pitch: int = 50  # espeak base pitch 0-99
+    prange: int = 50  # espeak pitch range 0-99
 
 
-def make_speakers(seed: int) -> list[Speaker]:
-    """The corpus's speakers, deterministic per seed; slot 0 of each voice is its default setting."""
+def _festival_speakers(seed: int) -> list[tuple[int, Speaker]]:
     out = []
     for v, voice in enumerate(VOICES):
         for k in range(SPEAKERS_PER_VOICE):
             rng = np.random.default_rng([seed, v, k])
             default = k == 0
             neutral = k in NEUTRAL_SLOTS
-            out.append(Speaker(
-                name=f"{voice.split('_')[0]}{k}",
+            hts = voice in HTS_VOICES
+            f0_mean = 105.0 if default else float(rng.uniform(80, 170))
+            f0_std = 14.0 if default else float(rng.uniform(8, 30))
+            stretch = 1.0 if default else float(rng.uniform(0.8, 1.3))
+            out.append((k, Speaker(
+                name=f"{voice.split('_')[0] if not hts else voice.split('_')[2]}{k}",
                 voice=voice,
-                f0_mean=105.0 if default else float(rng.uniform(80, 170)),
-                f0_std=14.0 if default else float(rng.uniform(8, 30)),
-                stretch=1.0 if default else float(rng.uniform(0.8, 1.3)),
+                f0_mean=0.0 if hts else f0_mean,
+                f0_std=0.0 if hts else f0_std,
+                stretch=stretch,
                 style=Style.neutral() if neutral else Style.random(rng),
                 neutral=neutral,
                 split="val" if k in VAL_SLOTS else "train",
-            ))
+                semitones=0.0 if default or not hts else float(rng.uniform(-4.0, 3.0)),
+            )))
     return out
+
+
+def _espeak_speakers(seed: int) -> list[tuple[int, Speaker]]:
+    out = []
+    for v, (voice, n) in enumerate(ESPEAK_VOICES):
+        val = {n - 1} | ({n - 2} if n >= 6 else set())
+        neutral_slots = {0, n - 1} | ({2} if n >= 6 else set())
+        for k in range(n):
+            rng = np.random.default_rng([seed, 7_000 + v, k])
+            default = k == 0
+            neutral = k in neutral_slots
+            variant = espeak.VARIANTS[int(rng.integers(len(espeak.VARIANTS)))]
+            out.append((k, Speaker(
+                name=f"espeak_{voice.replace('-', '')}{k}",
+                voice=voice if default else f"{voice}+{variant}",
+                f0_mean=0.0, f0_std=0.0, stretch=1.0,
+                style=Style.neutral() if neutral else Style.random(rng),
+                neutral=neutral,
+                split="val" if k in val else "train",
+                engine="espeak",
+                lang=espeak.lang_of(voice),
+                rate=175 if default else int(rng.integers(130, 231)),
+                pitch=50 if default else int(rng.integers(25, 81)),
+                prange=50 if default else int(rng.integers(20, 91)),
+            )))
+    return out
+
+
+def make_speakers(seed: int, engines: tuple[str, ...] = ENGINES) -> list[Speaker]:
+    """The corpus's speakers, deterministic per seed; slot 0 of each voice is its default setting.
+    Ordered slot by slot across voices and engines, so any prefix of the round-robin mixes them."""
+    bad = set(engines) - set(ENGINES)
+    if bad or not engines:
+        raise ValueError(f"unknown engines {sorted(bad)} (choose from {ENGINES}; flite is kept out of training)")
+    slotted: list[tuple[int, Speaker]] = []
+    if "festival" in engines:
+        slotted += _festival_speakers(seed)
+    if "espeak" in engines:
+        slotted += _espeak_speakers(seed)
+    return [sp for _, (_, sp) in sorted(enumerate(slotted), key=lambda e: (e[1][0], e[0]))]
 
 
 # ---------------------------------------------------------------------------- festival
@@ -160,15 +229,17 @@ class Job:
     speaker: Speaker
     text: str
     silver: bool
+    augment: bool = False  # recording-condition augmentation (core/augment.py)
 
 
-def plan(idx: int, speakers: list[Speaker], seed: int) -> Job:
-    """Utterance number idx: speaker round-robin, text and tier from its own seeded generator."""
+def plan(idx: int, speakers: list[Speaker], seed: int, augment_share: float = AUGMENT_SHARE) -> Job:
+    """Utterance number idx: speaker round-robin, text, tier and augmentation from its own seeded generator."""
     sp = speakers[idx % len(speakers)]
     rng = np.random.default_rng([seed, 1_000_003, idx])
-    text = make_sentence(rng)
+    text = make_sentence(rng) if sp.lang == "en" else espeak.make_text(sp.lang, rng)
     silver = sp.split == "train" and rng.random() < SILVER_SHARE
-    return Job(f"{sp.name}-{idx:06d}", sp, text, silver)
+    augmented = rng.random() < augment_share
+    return Job(f"{sp.name}-{idx:06d}", sp, text, silver, augmented)
 
 
 def _scheme(jobs: list[Job], tmp: Path) -> str:
@@ -176,11 +247,17 @@ def _scheme(jobs: list[Job], tmp: Path) -> str:
     lines = []
     for j in sorted(jobs, key=lambda j: j.speaker.name):
         s = j.speaker
+        if s.voice in HTS_VOICES:  # HTS makes its own f0; its speed is the engine's "-r" (>1 faster)
+            lines += [f"(voice_{s.voice})",
+                      f"(set! hts_engine_params (append {s.voice}::hts_engine_params '((\"-r\" {1 / s.stretch:.3f}))))"]
+        else:
+            lines += [
+                f"(voice_{s.voice})",
+                f"(set! int_lr_params '((target_f0_mean {s.f0_mean:.1f}) (target_f0_std {s.f0_std:.1f})"
+                " (model_f0_mean 170) (model_f0_std 34)))",
+            ]
         lines += [
-            f"(voice_{s.voice})",
-            f"(set! int_lr_params '((target_f0_mean {s.f0_mean:.1f}) (target_f0_std {s.f0_std:.1f})"
-            " (model_f0_mean 170) (model_f0_std 34)))",
-            f"(Parameter.set 'Duration_Stretch {s.stretch:.3f})",
+            f"(Parameter.set 'Duration_Stretch {1.0 if s.voice in HTS_VOICES else s.stretch:.3f})",
             f'(set! u (SynthText "{j.text}"))',
             f'(utt.save.wave u "{tmp / (j.uid + ".wav")}" \'riff)',
             f'(utt.save.segs u "{tmp / (j.uid + ".segs")}")',
@@ -201,7 +278,41 @@ def read_segs(path: Path) -> list[Segment]:
     return segs
 
 
-def synthesize(jobs: list[Job], tmp: Path) -> dict[str, tuple[np.ndarray, list[Segment]]]:
+def _to_sr(audio: np.ndarray, sr: int) -> np.ndarray:
+    if sr == SR:
+        return audio
+    import librosa
+    return librosa.resample(audio, orig_sr=sr, target_sr=SR)
+
+
+def _pitch_shift(wav: Path, semitones: float) -> None:
+    """sox's pitch shift in place (duration kept; length fixed up by the caller)."""
+    shifted = wav.with_name(wav.stem + ".pitch.wav")
+    subprocess.run(["sox", str(wav), str(shifted), "pitch", f"{100 * semitones:.0f}"], check=True,
+                   capture_output=True, timeout=120)
+    os.replace(shifted, wav)
+
+
+MIN_LEAD_S = 0.22  # a leading pause at least this long (the HTS voice's shrinks when it speaks fast)
+
+
+def ensure_lead(audio: np.ndarray, segs: list[Segment], min_lead_s: float = MIN_LEAD_S
+                ) -> tuple[np.ndarray, list[Segment]]:
+    """Prepend silence so the utterance opens with a pause of at least min_lead_s (the rest pose)."""
+    lead = segs[0][1] - segs[0][0] if segs and segs[0][2] == "pau" else 0.0
+    n = int(round(max(0.0, min_lead_s - lead) * SR))
+    if n == 0:
+        return audio, segs
+    shift = n / SR
+    moved = [(s + shift, e + shift, p) for s, e, p in segs]
+    if segs and segs[0][2] == "pau":
+        moved[0] = (0.0, moved[0][1], "pau")
+    else:
+        moved.insert(0, (0.0, shift, "pau"))
+    return np.concatenate([np.zeros(n, np.float32), np.asarray(audio, np.float32)]), moved
+
+
+def synthesize_festival(jobs: list[Job], tmp: Path) -> dict[str, tuple[np.ndarray, list[Segment]]]:
     """Run one festival process over the jobs; returns the ones that came out: uid -> (16 kHz audio, segments)."""
     tmp.mkdir(parents=True, exist_ok=True)
     script = tmp / "batch.scm"
@@ -211,14 +322,73 @@ def synthesize(jobs: list[Job], tmp: Path) -> dict[str, tuple[np.ndarray, list[S
     for j in jobs:
         wav, segs = tmp / f"{j.uid}.wav", tmp / f"{j.uid}.segs"
         if wav.exists() and segs.exists():
+            n_orig = sf.info(wav).frames
+            if j.speaker.semitones and shutil.which("sox"):
+                _pitch_shift(wav, j.speaker.semitones)
             audio, sr = sf.read(wav, dtype="float32")
-            if sr != SR:
-                import librosa
-                audio = librosa.resample(audio, orig_sr=sr, target_sr=SR)
-            out[j.uid] = (audio, read_segs(segs))
+            audio = np.pad(audio, (0, max(0, n_orig - len(audio))))[:n_orig]
+            out[j.uid] = ensure_lead(_to_sr(audio, sr), read_segs(segs))
     shutil.rmtree(tmp, ignore_errors=True)
     if not out:
         raise RuntimeError(f"festival synthesized none of {len(jobs)} utterances: {run.stderr[-2000:]}")
+    return out
+
+
+# ---------------------------------------------------------------------------- espeak-ng
+def espeak_pad(job: Job, audio: np.ndarray, sr: int, events: list[tuple[int, str]]
+               ) -> tuple[np.ndarray, list[tuple[int, str]]]:
+    """espeak audio and events -> 16 kHz audio padded with a leading and a trailing pause (lengths
+    drawn per utterance) and the events in its samples, ending in a pause."""
+    rng = np.random.default_rng(zlib.crc32(("pad" + job.uid).encode()))
+    a = _to_sr(audio, sr)
+    lead, tail = int(rng.uniform(0.3, 0.45) * SR), int(rng.uniform(0.1, 0.25) * SR)
+    padded = np.concatenate([np.zeros(lead, np.float32), a.astype(np.float32), np.zeros(tail, np.float32)])
+    ev = [(lead + int(round(s * SR / sr)), m) for s, m in events]
+    if not espeak.to_phones(events[-1][1], job.speaker.lang) == ("pau",):
+        ev.append((lead + len(a), "_"))  # the speech ends where espeak's audio ends
+    return padded, ev
+
+
+def espeak_segments(job: Job, audio: np.ndarray, sr: int, events: list[tuple[int, str]]
+                    ) -> tuple[np.ndarray, list[Segment]]:
+    """espeak audio + phoneme events -> padded 16 kHz audio (`espeak_pad`) and its segments, with the
+    stop closures moved onto the stops."""
+    padded, ev = espeak_pad(job, audio, sr, events)
+    segs = espeak.segments_from_events(ev, len(padded), SR, job.speaker.lang)
+    return padded, espeak.move_stop_closures(padded, SR, segs)
+
+
+def synthesize_espeak(jobs: list[Job], tmp: Path) -> dict[str, tuple[np.ndarray, list[Segment]]]:
+    """Run one espeak-ng worker process (core/espeak.py) over the jobs: uid -> (16 kHz audio, segments)."""
+    tmp.mkdir(parents=True, exist_ok=True)
+    spec = tmp / "jobs.json"
+    spec.write_text(json.dumps([dict(uid=j.uid, text=j.text, voice=j.speaker.voice, rate=j.speaker.rate,
+                                     pitch=j.speaker.pitch, range=j.speaker.prange) for j in jobs]))
+    module = espeak.__name__
+    root = Path(espeak.__file__).parents[len(module.split(".")) - 1]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")]))
+    run = subprocess.run([sys.executable, "-m", module, str(spec), str(tmp)], capture_output=True, text=True,
+                         timeout=600, env=env)
+    out = {}
+    for j in jobs:
+        wav, meta = tmp / f"{j.uid}.wav", tmp / f"{j.uid}.json"
+        if wav.exists() and meta.exists():
+            audio, sr = sf.read(wav, dtype="float32")
+            events = [(int(s), str(m)) for s, m in json.loads(meta.read_text())["events"]]
+            out[j.uid] = espeak_segments(j, audio, sr, events)
+    shutil.rmtree(tmp, ignore_errors=True)
+    if not out:
+        raise RuntimeError(f"espeak-ng synthesized none of {len(jobs)} utterances: {run.stderr[-2000:]}")
+    return out
+
+
+def synthesize(jobs: list[Job], tmp: Path) -> dict[str, tuple[np.ndarray, list[Segment]]]:
+    """Synthesize a batch, each engine's jobs in one process of that engine."""
+    out = {}
+    for engine, fn in (("festival", synthesize_festival), ("espeak", synthesize_espeak)):
+        mine = [j for j in jobs if j.speaker.engine == engine]
+        if mine:
+            out.update(fn(mine, tmp / engine))
     return out
 
 
@@ -239,10 +409,13 @@ def write_utterance(utt_dir: Path, job: Job, audio: np.ndarray, segs: list[Segme
     """Compute the performance and write <uid>.wav then <uid>.npz (the npz marks it done)."""
     n = n_frames_for(len(audio))
     sp = job.speaker
-    face, tongue = perform(segs, n, sp.style, frame_loudness(audio, n))
+    face, tongue = perform(segs, n, sp.style, frame_loudness(audio, n))  # the clean delivery
     rng = np.random.default_rng(zlib.crc32(job.uid.encode()))
     if job.silver:
         face, tongue = degrade_silver(face, rng), np.zeros_like(tongue)
+    params: dict = {}
+    if job.augment:
+        audio, params = aug.augment(audio, SR, [zlib.crc32(job.uid.encode()), 2])
     _write_atomic(utt_dir / f"{job.uid}.wav", lambda f: sf.write(f, audio, SR, format="WAV", subtype="PCM_16"))
     arrays = dict(
         phones_start=np.array([s for s, _, _ in segs], np.float64),
@@ -252,6 +425,8 @@ def write_utterance(utt_dir: Path, job: Job, audio: np.ndarray, segs: list[Segme
         speaker=np.array(sp.name), quality=np.array("silver" if job.silver else "gold"),
         has_tongue=np.array(not job.silver), style=np.array(sp.style.to_json()),
         text=np.array(job.text), duration_s=np.array(len(audio) / SR),
+        augment=np.array(json.dumps(params, sort_keys=True)), engine=np.array(sp.engine),
+        voice=np.array(sp.voice), lang=np.array(sp.lang),
     )
     _write_atomic(utt_dir / f"{job.uid}.npz", lambda f: np.savez(f, **arrays))
     return _entry(job, len(audio))
@@ -260,18 +435,44 @@ def write_utterance(utt_dir: Path, job: Job, audio: np.ndarray, segs: list[Segme
 def _entry(job: Job, n_samples: int) -> dict:
     return dict(id=job.uid, speaker=job.speaker.name, duration_s=round(n_samples / SR, 4),
                 n_frames=n_frames_for(n_samples), quality="silver" if job.silver else "gold",
-                has_tongue=not job.silver, split=job.speaker.split)
+                has_tongue=not job.silver, split=job.speaker.split, engine=job.speaker.engine,
+                lang=job.speaker.lang, augmented=job.augment)
 
 
-def write_index(out: Path, speakers: list[Speaker], entries: list[dict], seed: int) -> dict:
-    """index.json: utterances, speakers (with style and split) and the speaker split."""
+def summarize(speakers: list[Speaker], entries: list[dict]) -> dict:
+    """Per engine: speakers (train/val), languages, minutes gold/silver/augmented."""
+    by_name = {s.name: s for s in speakers}
+    out: dict = {}
+    for e in entries:
+        sp = by_name[e["speaker"]]
+        key = f"{sp.engine}:{sp.voice.split('+')[0]}" if sp.engine == "festival" else sp.engine
+        d = out.setdefault(key, dict(speakers=set(), val_speakers=set(), langs=set(), gold_min=0.0,
+                                     silver_min=0.0, augmented_min=0.0, val_min=0.0, utterances=0))
+        d["speakers"].add(sp.name)
+        d["langs"].add(sp.lang)
+        if sp.split == "val":
+            d["val_speakers"].add(sp.name)
+            d["val_min"] += e["duration_s"] / 60
+        d[f"{e['quality']}_min"] += e["duration_s"] / 60
+        d["augmented_min"] += e["duration_s"] / 60 if e.get("augmented") else 0.0
+        d["utterances"] += 1
+    return {k: {f: (sorted(v) if isinstance(v, set) else round(v, 2) if isinstance(v, float) else v)
+                for f, v in d.items()} for k, d in sorted(out.items())}
+
+
+def write_index(out: Path, speakers: list[Speaker], entries: list[dict], seed: int,
+                engines: tuple[str, ...] = ENGINES, augment_share: float = AUGMENT_SHARE) -> dict:
+    """index.json: utterances, speakers (with style and split), the speaker split and a summary."""
     used = {e["speaker"] for e in entries}
     index = dict(
-        fps=FPS, sample_rate=SR, seed=seed, engine="festival",
+        fps=FPS, sample_rate=SR, seed=seed, engine="+".join(engines), engines=list(engines),
+        augment_share=augment_share,
         face_channels=list(FACE_CHANNELS), tongue_channels=list(TONGUE_CHANNELS),
         total_minutes=round(sum(e["duration_s"] for e in entries) / 60, 3),
-        speakers={s.name: dict(voice=s.voice, f0_mean=s.f0_mean, f0_std=s.f0_std, stretch=s.stretch,
-                               style=asdict(s.style), neutral=s.neutral, split=s.split)
+        summary=summarize(speakers, entries),
+        speakers={s.name: dict(voice=s.voice, engine=s.engine, lang=s.lang, f0_mean=s.f0_mean, f0_std=s.f0_std,
+                               stretch=s.stretch, semitones=s.semitones, rate=s.rate, pitch=s.pitch,
+                               prange=s.prange, style=asdict(s.style), neutral=s.neutral, split=s.split)
                   for s in speakers if s.name in used},
         split=dict(train=[s.name for s in speakers if s.split == "train" and s.name in used],
                    val=[s.name for s in speakers if s.split == "val" and s.name in used],
@@ -283,13 +484,21 @@ def write_index(out: Path, speakers: list[Speaker], entries: list[dict], seed: i
 
 
 # ---------------------------------------------------------------------------- build
-def build(out: Path, minutes: float, seed: int = 0, jobs: int = 2) -> dict:
-    """Build (or resume) a corpus of at least `minutes` of audio under `out`; returns the index."""
-    if shutil.which("festival") is None:
+def build(out: Path, minutes: float, seed: int = 0, jobs: int = 2,
+          engines: tuple[str, ...] | list[str] = ENGINES, augment_share: float = AUGMENT_SHARE) -> dict:
+    """Build (or resume) a corpus of at least `minutes` of audio under `out`; returns the index.
+    The same (seed, engines, augment_share) resume the same utterances."""
+    engines = tuple(engines)
+    if "festival" in engines and shutil.which("festival") is None:
         raise RuntimeError("festival is not on PATH")
+    if "espeak" in engines:
+        import ctypes.util
+        if ctypes.util.find_library("espeak-ng") is None:
+            raise RuntimeError("libespeak-ng is not installed")
+    out = Path(out)
     utt_dir = out / "utt"
     utt_dir.mkdir(parents=True, exist_ok=True)
-    speakers = make_speakers(seed)
+    speakers = make_speakers(seed, engines)
     target_s = minutes * 60
     entries: list[dict] = []
     done_s = new_s = 0.0
@@ -302,7 +511,7 @@ def build(out: Path, minutes: float, seed: int = 0, jobs: int = 2) -> dict:
         nonlocal idx, done_s
         batch: list[Job] = []
         while len(batch) < BATCH and done_s + _avg_s() * (_inflight() + len(batch)) < target_s:
-            job = plan(idx, speakers, seed)
+            job = plan(idx, speakers, seed, augment_share)
             idx += 1
             wav, npz = utt_dir / f"{job.uid}.wav", utt_dir / f"{job.uid}.npz"
             if wav.exists() and npz.exists():
@@ -329,7 +538,7 @@ def build(out: Path, minutes: float, seed: int = 0, jobs: int = 2) -> dict:
             results = fut.result()
             for job in batch:
                 if job.uid not in results:
-                    print(f"[corpus] festival produced nothing for {job.uid}: {job.text!r}", flush=True)
+                    print(f"[corpus] {job.speaker.engine} produced nothing for {job.uid}: {job.text!r}", flush=True)
                     continue
                 entry = write_utterance(utt_dir, job, *results[job.uid])
                 entries.append(entry)
@@ -340,20 +549,25 @@ def build(out: Path, minutes: float, seed: int = 0, jobs: int = 2) -> dict:
             print(f"[corpus] {done_s / 60:.1f}/{minutes:.1f} min, {len(entries)} utts, "
                   f"{elapsed:.0f} s elapsed, ~{left:.0f} s left", flush=True)
     entries.sort(key=lambda e: e["id"])
-    return write_index(out, speakers, entries, seed)
+    return write_index(out, speakers, entries, seed, engines, augment_share)
 
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--minutes", type=float, required=True)
-    ap.add_argument("--engine", choices=["festival"], default="festival")
+    ap.add_argument("--engines", default=",".join(ENGINES),
+                    help=f"comma-separated, from {','.join(ENGINES)} (flite is held out for testing)")
+    ap.add_argument("--augment-share", type=float, default=AUGMENT_SHARE,
+                    help="share of utterances with augmented recording conditions (0 = all clean)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--jobs", type=int, default=2, help="parallel festival processes")
+    ap.add_argument("--jobs", type=int, default=2, help="parallel synthesis processes")
     a = ap.parse_args(argv)
-    index = build(a.out, a.minutes, a.seed, a.jobs)
+    engines = tuple(e.strip() for e in a.engines.split(",") if e.strip())
+    index = build(a.out, a.minutes, a.seed, a.jobs, engines, a.augment_share)
     print(f"[corpus] done: {len(index['utterances'])} utterances, {index['total_minutes']:.1f} min, "
           f"train {index['split']['train']}, val {index['split']['val']} (neutral {index['split']['val_neutral']})")
+    print(json.dumps(index["summary"], indent=1))
     if ph.unknown_phones:
         print(f"[corpus] unknown phones mapped to {ph.NEUTRAL_PHONE}: {dict(ph.unknown_phones)}", file=sys.stderr)
 

@@ -1,4 +1,5 @@
-"""Phones -> coarticulated rig curves, and the festival corpus builder."""
+"""Phones -> coarticulated rig curves, augmentation, espeak-ng timings, and the corpus builder."""
+import ctypes.util
 import json
 import math
 import shutil
@@ -7,7 +8,7 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from voice2face.core import corpus, performance as pf, phonemes as ph
+from voice2face.core import augment as ag, corpus, espeak, performance as pf, phonemes as ph
 from voice2face.core.channels import FACE_CHANNELS, TONGUE_CHANNELS
 
 JAW = FACE_CHANNELS.index("jawOpen")
@@ -119,27 +120,168 @@ def test_sentences_are_deterministic():
     assert a[0] == a[1] and 4 <= len(a[0].split()) <= 12
 
 
-@needs_festival
-def test_tiny_corpus(tmp_path):
-    index = corpus.build(tmp_path, minutes=0.15, seed=0)
+def _check_corpus(root, index, engines=None):
+    """Every utterance: frames match the wav, leading pause rests, gold bilabials seal, augment recorded."""
     utts = index["utterances"]
-    assert len(utts) >= 3 and (tmp_path / "index.json").exists()
-    assert json.loads((tmp_path / "index.json").read_text())["utterances"] == utts
+    assert len(utts) >= 3 and (root / "index.json").exists()
+    assert json.loads((root / "index.json").read_text())["utterances"] == utts
     for u in utts:
-        wav, npz = tmp_path / "utt" / f"{u['id']}.wav", tmp_path / "utt" / f"{u['id']}.npz"
+        wav, npz = root / "utt" / f"{u['id']}.wav", root / "utt" / f"{u['id']}.npz"
         audio, sr = sf.read(wav)
         d = np.load(npz)
         n = math.ceil(len(audio) / sr * 30)
         assert sr == 16000 and d["face"].shape == (n, len(FACE_CHANNELS)) and u["n_frames"] == n
         assert d["tongue"].shape == (n, len(TONGUE_CHANNELS))
         assert str(d["quality"]) in ("gold", "silver") and str(d["speaker"]) == u["speaker"]
+        assert engines is None or str(d["engine"]) in engines
         pf.Style(**json.loads(str(d["style"])))
-        assert d["phones"][0] == "pau" and np.abs(d["face"][0]).max() < 1e-2  # leading pause rests
+        # the leading pause rests (silver carries the video solver's noise)
+        assert d["phones"][0] == "pau" and np.abs(d["face"][0]).max() < (1e-2 if u["quality"] == "gold" else 0.1)
+        assert np.all(np.diff(d["phones_start"]) > 0) and np.allclose(d["phones_start"][1:], d["phones_end"][:-1])
+        assert d["phones_end"][-1] <= len(audio) / sr + 1e-6
+        params = json.loads(str(d["augment"]))
+        assert bool(params) == u["augmented"]
+        if "noise" in params:
+            assert ag.SNR_DB[0] <= params["noise"]["snr_db"] <= ag.SNR_DB[1]
         if str(d["quality"]) == "gold":
             for s, e, p in zip(d["phones_start"], d["phones_end"], d["phones"]):
                 if p in ph.BILABIALS:
                     assert _sealed(d["face"], s, e), (u["id"], p, s)
+    return utts
+
+
+@needs_festival
+def test_tiny_corpus(tmp_path):
+    index = corpus.build(tmp_path, minutes=0.15, seed=0)
+    utts = _check_corpus(tmp_path, index)
     mtimes = {p: p.stat().st_mtime_ns for p in (tmp_path / "utt").iterdir()}
     again = corpus.build(tmp_path, minutes=0.15, seed=0)
     assert again["utterances"] == utts
     assert {p: p.stat().st_mtime_ns for p in (tmp_path / "utt").iterdir()} == mtimes
+
+
+@needs_festival
+def test_tiny_festival_corpus_has_the_hts_voice(tmp_path):
+    index = corpus.build(tmp_path, minutes=0.15, seed=0, engines=("festival",))
+    _check_corpus(tmp_path, index, engines={"festival"})
+    voices = {index["speakers"][u["speaker"]]["voice"] for u in index["utterances"]}
+    assert "cmu_us_slt_arctic_hts" in voices and not ph.unknown_phones.get("", 0)
+
+
+# ------------------------------------------------------------------ augmentation
+def _speechlike(sr=16000, seconds=2.0, seed=0):
+    """Silence, then tone bursts with harmonics (onset at 0.5 s), then silence."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(int(seconds * sr)) / sr
+    env = ((t > 0.5) & (t < 0.8)) | ((t > 1.0) & (t < 1.5))
+    x = sum(np.sin(2 * np.pi * f * t) / k for k, f in enumerate((150, 300, 450, 900, 2500), 1))
+    return (0.3 * x * env + rng.normal(0, 1e-4, len(t))).astype(np.float32)
+
+
+def test_augment_keeps_length_changes_signal_and_is_deterministic():
+    x = _speechlike()
+    kinds = set()
+    for seed in range(30):
+        y, params = ag.augment(x, 16000, [seed, 2])
+        assert y.shape == x.shape and y.dtype == np.float32 and np.isfinite(y).all()
+        assert np.abs(y).max() <= ag.PEAK + 1e-6
+        assert not np.allclose(y, x, atol=1e-3)
+        assert "eq" in params or "noise" in params
+        assert ag.GAIN_DB[0] <= params["gain_db"] <= ag.GAIN_DB[1]
+        if "noise" in params:
+            kinds.add(params["noise"]["kind"])
+            assert ag.SNR_DB[0] <= params["noise"]["snr_db"] <= ag.SNR_DB[1]
+        if "reverb" in params:
+            assert ag.RT60_S[0] <= params["reverb"]["rt60_s"] <= ag.RT60_S[1]
+        y2, params2 = ag.augment(x, 16000, [seed, 2])
+        assert np.array_equal(y, y2) and params == params2
+        json.dumps(params)
+    assert len(kinds) >= 3
+
+
+@pytest.mark.parametrize("kind", ag.NOISES)
+def test_augment_noise_is_at_the_drawn_snr(kind):
+    x = _speechlike()
+    for snr in (15.0, 27.0, 40.0):
+        y = ag.apply(x, 16000, {"noise": {"kind": kind, "snr_db": snr}}, np.random.default_rng(0))
+        assert abs(ag.snr_db(x, y - x, 16000) - snr) < 0.1
+
+
+def test_augment_keeps_timing():
+    """Band-limiting and reverb don't move the speech: silence before the first onset stays quiet and
+    the onset stays at 0.5 s."""
+    x = _speechlike()
+    params = {"bandlimit": {"rate": 8000, "bits": 8}, "reverb": {"rt60_s": 0.5, "wet_db": -2.0}}
+    y = ag.apply(x, 16000, params, np.random.default_rng(0))
+    e = espeak.frame_energy_db(y, 16000, 0.0025, 0.005)
+    onset = np.argmax(e > e.max() - 20) * 0.0025
+    assert abs(onset - 0.5) < 0.006 and e[: int(0.48 / 0.0025)].max() < e.max() - 40
+
+
+# ------------------------------------------------------------------ espeak-ng
+needs_espeak = pytest.mark.skipif(ctypes.util.find_library("espeak-ng") is None, reason="no libespeak-ng")
+
+
+def test_espeak_phone_table():
+    assert espeak.to_phones("tS") == ("ch",) and espeak.to_phones("dZ") == ("jh",)
+    assert espeak.to_phones("pf", "de") == ("p", "f") and espeak.to_phones("ts", "de") == ("t", "s")
+    assert espeak.to_phones("_:") == ("pau",) and espeak.to_phones("_!") == ("pau",)
+    assert espeak.to_phones("T") == ("th",) and espeak.to_phones("D") == ("dh",) and espeak.to_phones("S") == ("sh",)
+    assert espeak.to_phones("a", "en") == ("ae",) and espeak.to_phones("a", "de") == ("aa",)
+    assert espeak.to_phones("E~", "fr") == ("eh",) and espeak.to_phones("i:") == ("iy",)
+    assert espeak.to_phones("qq%") == (ph.NEUTRAL_PHONE,)
+    for value in espeak.ESPEAK_PHONES.values():
+        for p in (value if isinstance(value, tuple) else (value,)):
+            assert p in ph.PHONES, p
+
+
+@needs_espeak
+@pytest.mark.parametrize("voice", ["en+m3", "en-us+f2", "de", "it+m5"])
+def test_espeak_p_segment_contains_the_closure(voice):
+    """espeak-ng marks /p/ at its burst; after the fix the quiet closure before the burst is inside the
+    /p/ segment (its first 20 ms are quiet) and the phone before it ends where the closure starts."""
+    eng = espeak.Espeak()
+    text = {"en": "a happy puppy paid a cheap pipe", "de": "Puppe Lippe Suppe Papa",
+            "it": "la pipa del papa, sapone"}[espeak.lang_of(voice)]
+    audio, events = eng.synth(text, voice)
+    job = corpus.Job("t-000000", corpus.Speaker("t", voice, 0, 0, 1, pf.Style(), True, "train", "espeak",
+                                                 espeak.lang_of(voice)), text, False)
+    audio16, segs = corpus.espeak_segments(job, audio, eng.sr, events)
+    raw = espeak.segments_from_events(corpus.espeak_pad(job, audio, eng.sr, events)[1], len(audio16), 16000,
+                                      espeak.lang_of(voice))  # as espeak-ng times them
+    e = espeak.frame_energy_db(audio16, 16000, 0.0025, 0.005)
+    quiet = np.percentile(e, 95) - 25
+    checked = moved = 0
+    for i, (s, end, p) in enumerate(segs):
+        if p != "p" or segs[i - 1][2] == "pau":
+            continue
+        k = int(round(s / 0.0025))
+        assert e[k: k + 8].max() < quiet, (voice, s)  # the first 20 ms of /p/: closure
+        checked += 1
+        raw_start = min((rs for rs, _, rp in raw if rp == "p" and 0 <= rs - s < 0.15), key=lambda r: r - s)
+        moved += raw_start - s > 0.02
+    assert checked >= 2 and moved >= checked - 1
+
+
+@needs_espeak
+def test_tiny_espeak_corpus(tmp_path):
+    index = corpus.build(tmp_path, minutes=0.4, seed=0, engines=("espeak",))
+    utts = _check_corpus(tmp_path, index, engines={"espeak"})
+    langs = {index["speakers"][u["speaker"]]["lang"] for u in utts}
+    assert {"en", "de", "es", "fr"} <= langs
+    assert any(u["augmented"] for u in utts) and not all(u["augmented"] for u in utts)
+
+
+def test_speakers_hold_out_a_neutral_speaker_per_engine():
+    speakers = corpus.make_speakers(0)
+    names = [s.name for s in speakers]
+    assert len(set(names)) == len(names)
+    for engine in corpus.ENGINES:
+        mine = [s for s in speakers if s.engine == engine]
+        assert any(s.split == "val" and s.neutral for s in mine)
+        assert any(s.split == "train" and s.neutral for s in mine)
+    slt = [s for s in speakers if s.voice == "cmu_us_slt_arctic_hts"]
+    assert any(s.split == "val" and s.neutral for s in slt)
+    assert not any("flite" in s.voice for s in speakers)
+    with pytest.raises(ValueError):
+        corpus.make_speakers(0, ("flite",))
