@@ -16,3 +16,30 @@ if not _link.exists():
     _link.symlink_to(ROOT)
 if "voice2face" not in sys.modules:
     sys.path.insert(0, str(_link_dir))
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture
+def tiny_model():
+    """A small, untrained model with the template head's real dimensions (for I/O tests, not quality)."""
+    import numpy as np
+    import torch
+
+    from voice2face.core import channels, features, rig, template_head
+    from voice2face.core.inference import Voice2FaceModel
+    from voice2face.core.models import CVAE, CVAEConfig, FaceMesh2Rig
+    from voice2face.core.tongue_mesh2rig import TongueMesh2Rig
+
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    small = dict(freq_channels=8, time_channels=8, lstm_hidden=8, fc_hidden=32)
+    d_face = rig.face_offsets(np.zeros((1, len(channels.FACE_CHANNELS)))).shape[1]
+    tongue_rig = rng.uniform(0, 1, size=(200, len(channels.TONGUE_CHANNELS)))
+    tongue_off = (rig.tongue_local_vertices(tongue_rig) - rig.tongue_local_vertices(tongue_rig[:1] * 0)).reshape(200, -1)
+    stats = features.FeatureStats(np.zeros(features.N_FEATURES, np.float32), np.ones(features.N_FEATURES, np.float32))
+    return Voice2FaceModel(
+        CVAE(CVAEConfig(out_dim=d_face, z_dim=4, **small)), CVAE(CVAEConfig(out_dim=tongue_off.shape[1], z_dim=2, **small)),
+        FaceMesh2Rig(d_face, len(channels.FACE_CHANNELS), hidden=16), TongueMesh2Rig.fit(tongue_off, tongue_rig),
+        stats, 0.01, 0.01, template_head.fingerprint(), {"neutral": np.full(4, 0.5, np.float32)}).eval()

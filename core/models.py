@@ -1,0 +1,152 @@
+"""The networks of paper Sec. 3: the speech-conditioned cVAE (face and tongue) and the face Mesh2Rig.
+
+The frequency stack sees one 8 ms bin at a time (its convolutions run along the feature axis
+only), so callers run it once per bin of a clip and gather 64-bin windows from its output
+instead of recomputing each bin in every window that contains it.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+N_QUALITY = 2  # one-hot q: index 0 = gold (highest quality), 1 = silver
+GOLD = 0
+
+
+@dataclass(frozen=True)
+class CVAEConfig:
+    """Layer sizes of one cVAE; stored in the bundle manifest so loading can rebuild it."""
+
+    out_dim: int
+    n_features: int = 39
+    window_bins: int = 64
+    context: int = 3
+    freq_channels: int = 32
+    time_channels: int = 32
+    lstm_hidden: int = 128
+    fc_hidden: int = 256
+    z_dim: int = 16
+    n_quality: int = N_QUALITY
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class FrequencyStack(nn.Module):
+    """Per-bin formant analysis: 39 features -> `freq_channels`, convolving along features only."""
+
+    def __init__(self, cfg: CVAEConfig):
+        super().__init__()
+        chans = (1, 16, 32, 48)
+        layers: list[nn.Module] = []
+        for a, b in zip(chans[:-1], chans[1:]):
+            layers += [nn.Conv1d(a, b, 3, stride=2, padding=1), nn.LeakyReLU(0.2)]
+        self.convs = nn.Sequential(*layers)
+        length = cfg.n_features
+        for _ in chans[1:]:
+            length = (length + 1) // 2
+        self.out = nn.Linear(chans[-1] * length, cfg.freq_channels)
+
+    def forward(self, bins: torch.Tensor) -> torch.Tensor:
+        """(..., n_features) -> (..., freq_channels)"""
+        lead = bins.shape[:-1]
+        x = self.convs(bins.reshape(-1, 1, bins.shape[-1]))
+        return torch.relu(self.out(x.flatten(1))).reshape(*lead, -1)
+
+
+class TimeStack(nn.Module):
+    """Collapses a 64-bin window of per-bin features to one vector (co-articulation context).
+
+    With `cond_dim` > 0 (the decoder), the condition (z, q) is replicated along time and
+    appended to the channels at the input of every layer, as in the paper (after Karras et al.).
+    """
+
+    def __init__(self, cfg: CVAEConfig, cond_dim: int):
+        super().__init__()
+        self.cond_dim = cond_dim
+        n_layers, length = 0, cfg.window_bins
+        while length > 1:
+            length = (length + 1) // 2
+            n_layers += 1
+        c = cfg.time_channels
+        self.convs = nn.ModuleList(
+            nn.Conv1d((cfg.freq_channels if i == 0 else c) + cond_dim, c, 3, stride=2, padding=1)
+            for i in range(n_layers)
+        )
+
+    def forward(self, windows: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
+        """windows (B, window_bins, freq_channels), cond (B, cond_dim) -> (B, time_channels)"""
+        x = windows.transpose(1, 2)
+        for conv in self.convs:
+            if self.cond_dim:
+                x = torch.cat([x, cond[:, :, None].expand(-1, -1, x.shape[2])], 1)
+            x = torch.nn.functional.leaky_relu(conv(x), 0.2)
+        return x[:, :, 0]
+
+
+class CVAE(nn.Module):
+    """Speech-conditioned VAE over mesh offsets (paper Fig. 2)."""
+
+    def __init__(self, cfg: CVAEConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.freq = FrequencyStack(cfg)  # shared by encoder and decoder
+        self.enc_time = TimeStack(cfg, 0)
+        self.dec_time = TimeStack(cfg, cfg.z_dim + cfg.n_quality)
+        self.enc_lstm = nn.LSTM(cfg.time_channels, cfg.lstm_hidden, batch_first=True)
+        self.dec_lstm = nn.LSTM(cfg.time_channels, cfg.lstm_hidden, batch_first=True)
+        self.enc_pose = nn.Sequential(nn.Linear(cfg.out_dim, cfg.fc_hidden), nn.LeakyReLU(0.2))
+        self.enc_head = nn.Sequential(
+            nn.Linear(cfg.fc_hidden + cfg.lstm_hidden, cfg.fc_hidden), nn.LeakyReLU(0.2),
+            nn.Linear(cfg.fc_hidden, 2 * cfg.z_dim),
+        )
+        self.dec_hidden = nn.Sequential(nn.Linear(cfg.lstm_hidden, cfg.fc_hidden), nn.LeakyReLU(0.2))
+        self.dec_out = nn.Linear(cfg.fc_hidden, cfg.out_dim)
+        init_leaky(self)
+
+    def encode_codes(self, codes: torch.Tensor, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Encoder time-stack codes of S_{t-2..t} (B, context, time_channels) and pose a_t -> mu, logvar."""
+        h = self.enc_lstm(codes)[0][:, -1]
+        mu, logvar = self.enc_head(torch.cat([self.enc_pose(pose), h], 1)).chunk(2, 1)
+        return mu, logvar.clamp(-12, 6)
+
+    def decode_codes(self, codes: torch.Tensor) -> torch.Tensor:
+        """codes (B, context, time_channels) for S_{t-2..t} -> mesh offsets (B, out_dim)."""
+        return self.dec_out(self.dec_hidden_features(codes))
+
+    def dec_hidden_features(self, codes: torch.Tensor) -> torch.Tensor:
+        """The decoder up to (not including) its output layer, so inference can fold that layer."""
+        return self.dec_hidden(self.dec_lstm(codes)[0][:, -1])
+
+    def condition(self, z: torch.Tensor, quality: torch.Tensor) -> torch.Tensor:
+        q = torch.nn.functional.one_hot(quality, self.cfg.n_quality).to(z.dtype)
+        return torch.cat([z, q], 1)
+
+
+def init_leaky(module: nn.Module) -> None:
+    """He initialization for the leaky-ReLU stacks: PyTorch's default shrinks the signal ~1.7x per
+    layer, which starves the 6-layer time stack of gradient."""
+    for m in module.modules():
+        if isinstance(m, (nn.Conv1d, nn.Linear)):
+            nn.init.kaiming_normal_(m.weight, a=0.2, nonlinearity="leaky_relu")
+            nn.init.zeros_(m.bias)
+
+
+class FaceMesh2Rig(nn.Module):
+    """MLP with two hidden layers from normalized mesh offsets to rig values (paper 3.2)."""
+
+    def __init__(self, in_dim: int, n_channels: int, hidden: int = 256):
+        super().__init__()
+        self.in_dim, self.n_channels, self.hidden = in_dim, n_channels, hidden
+        self.first = nn.Linear(in_dim, hidden)
+        self.rest = nn.Sequential(
+            nn.LeakyReLU(0.2), nn.Linear(hidden, hidden), nn.LeakyReLU(0.2), nn.Linear(hidden, n_channels)
+        )
+
+    def forward(self, offsets: torch.Tensor) -> torch.Tensor:
+        return self.rest(self.first(offsets))
+
+    def config(self) -> dict:
+        return {"in_dim": self.in_dim, "n_channels": self.n_channels, "hidden": self.hidden}

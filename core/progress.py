@@ -1,0 +1,31 @@
+"""A log-friendly progress bar: one line every few seconds with rate and time left."""
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+
+def format_seconds(s: float) -> str:
+    s = max(0, int(s))
+    return f"{s // 3600:d}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+class Progress:
+    def __init__(self, name: str, total: int, done: int = 0, log: Callable[[str], None] = print,
+                 every_s: float = 15.0):
+        self.name, self.total, self.log, self.every_s = name, total, log, every_s
+        self.start_done, self.t0 = done, time.monotonic()
+        self.last = self.t0
+
+    def update(self, done: int, values: dict[str, float] | None = None) -> None:
+        now = time.monotonic()
+        if now - self.last < self.every_s and done < self.total:
+            return
+        self.last = now
+        rate = (done - self.start_done) / max(now - self.t0, 1e-9)
+        left = (self.total - done) / rate if rate > 0 else float("inf")
+        filled = int(20 * done / max(self.total, 1))
+        extra = " ".join(f"{k} {v:.4g}" for k, v in (values or {}).items())
+        eta = format_seconds(left) if left != float("inf") else "?"
+        self.log(f"{self.name} [{'#' * filled}{'.' * (20 - filled)}] {done}/{self.total} "
+                 f"{rate:.1f}/s left {eta} {extra}")

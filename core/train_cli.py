@@ -1,0 +1,122 @@
+"""One command from nothing to a model bundle: corpus, both cVAEs, both Mesh2Rigs, neutral preset.
+
+    ./dev train --work data/train --minutes 25 --out weights_io/bundled
+
+Every stage resumes: the corpus skips finished utterances, each network continues from its last
+checkpoint in --work. Killing the command and running it again continues the run.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import corpus as corpus_builder
+from . import template_head
+from .dataset import Corpus, Utterance, load_corpus
+from .inference import Voice2FaceModel
+from .latent import Clip, optimize_latent
+from .models import CVAE, CVAEConfig, FaceMesh2Rig
+from .tongue_mesh2rig import TongueMesh2Rig
+from .training import (CVAETrainConfig, Mesh2RigTrainConfig, NormalLoss, fan_triangles, train_cvae,
+                       train_face_mesh2rig)
+
+PRESET_CLIP_FRAMES = 20  # paper 3.1.2: short validation clips of ca. 20 frames
+
+
+def log(msg: str) -> None:
+    print(time.strftime("%H:%M:%S"), msg, flush=True)
+
+
+def face_normal_loss(scale: float) -> NormalLoss:
+    head = template_head.template_head()
+    return NormalLoss(head.face_basis, fan_triangles(head.face_indices, head.face_counts),
+                      template_head.active_vertices(), scale)
+
+
+def neutral_clips(utts: list[Utterance], rng: np.random.Generator, n_clips: int = 24) -> list[Clip]:
+    """Short clips of neutral validation speakers, each holding a lip closure and some silence."""
+    clips = []
+    for i in rng.permutation(len(utts))[:n_clips]:
+        u = utts[i]
+        t0 = int(rng.integers(0, max(1, u.n_frames - PRESET_CLIP_FRAMES)))
+        n = min(PRESET_CLIP_FRAMES, u.n_frames - t0)
+        windows = u.windows[t0:t0 + n + 2]
+        lo, hi = int(windows.min()), int(windows.max()) + 1  # only the bins these windows read
+        clips.append(Clip(torch.from_numpy(u.feats[lo:hi]), torch.from_numpy(windows - lo).long(),
+                          torch.from_numpy(u.face[t0:t0 + n])))
+    return clips
+
+
+def gold_arrays(utts: list[Utterance], what: str) -> tuple[np.ndarray, np.ndarray]:
+    """Stacked (offsets, rig values) of every gold frame, for the Mesh2Rigs."""
+    gold = [u for u in utts if u.quality == 0 and u.tongue_rig is not None]
+    if what == "face":
+        return np.concatenate([u.face for u in gold]), np.concatenate([u.face_rig for u in gold])
+    return np.concatenate([u.tongue for u in gold]), np.concatenate([u.tongue_rig for u in gold])
+
+
+def train_all(data: Corpus, work: Path, face_cfg: CVAETrainConfig, tongue_cfg: CVAETrainConfig,
+              m2r_cfg: Mesh2RigTrainConfig) -> tuple[Voice2FaceModel, dict]:
+    work.mkdir(parents=True, exist_ok=True)
+    d_face, d_tongue = data.train[0].face.shape[1], next(u for u in data.train if u.tongue is not None).tongue.shape[1]
+    face = CVAE(CVAEConfig(out_dim=d_face))
+    tongue = CVAE(CVAEConfig(out_dim=d_tongue, z_dim=4))
+    summary: dict = {}
+    hist = train_cvae(face, data.train, "face", face_cfg, work / "face_cvae.pt", face_normal_loss(data.face_scale),
+                      log, "face cVAE")
+    summary["face_cvae_loss_last100"] = float(np.mean(hist[-100:])) if hist else None
+    hist = train_cvae(tongue, data.train, "tongue", tongue_cfg, work / "tongue_cvae.pt", None, log, "tongue cVAE")
+    summary["tongue_cvae_loss_last100"] = float(np.mean(hist[-100:])) if hist else None
+    x, y = gold_arrays(data.train, "face")
+    m2r = FaceMesh2Rig(x.shape[1], y.shape[1])
+    hist = train_face_mesh2rig(m2r, x, y, m2r_cfg, work / "face_m2r.pt", log)
+    summary["face_m2r_mse_last100"] = float(np.mean(hist[-100:])) if hist else None
+    tx, ty = gold_arrays(data.train, "tongue")
+    tongue_m2r = TongueMesh2Rig.fit(tx * data.tongue_scale, ty)
+    model = Voice2FaceModel(face, tongue, m2r, tongue_m2r, data.stats, data.face_scale, data.tongue_scale,
+                            template_head.fingerprint()).eval()
+    pool = data.neutral_val or data.val
+    result = optimize_latent(face, neutral_clips(pool, np.random.default_rng(0)))
+    model.presets["neutral"] = result.z
+    summary["neutral_preset"] = {"clips_from": "neutral validation speakers" if data.neutral_val else "validation",
+                                 "mse_z0": result.mse_zero, "mse_optimized": result.mse_after}
+    log(f"neutral preset: reconstruction MSE {result.mse_zero:.4f} (z=0) -> {result.mse_after:.4f}")
+    return model, summary
+
+
+def main(argv: list[str] | None = None) -> None:
+    from ..weights_io.bundle import save_bundle
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", type=Path, default=Path("data/train"), help="corpus and checkpoints go here")
+    ap.add_argument("--minutes", type=float, default=25.0, help="minutes of speech in the corpus")
+    ap.add_argument("--out", type=Path, default=None, help="bundle folder to write (default WORK/bundle)")
+    ap.add_argument("--face-steps", type=int, default=CVAETrainConfig.steps)
+    ap.add_argument("--tongue-steps", type=int, default=2000)
+    ap.add_argument("--m2r-steps", type=int, default=Mesh2RigTrainConfig.steps)
+    ap.add_argument("--sigma", type=float, default=Mesh2RigTrainConfig.sigma, help="Mesh2Rig input noise")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    corpus_dir = args.work / "corpus"
+    log(f"corpus: {args.minutes:g} min into {corpus_dir}")
+    corpus_builder.build(corpus_dir, args.minutes, seed=args.seed)
+    data = load_corpus(corpus_dir)
+    log(f"loaded {len(data.train)} training and {len(data.val)} held-out utterances")
+    face_cfg = CVAETrainConfig(steps=args.face_steps, seed=args.seed)
+    tongue_cfg = CVAETrainConfig(steps=args.tongue_steps, seed=args.seed)
+    m2r_cfg = Mesh2RigTrainConfig(steps=args.m2r_steps, sigma=args.sigma, seed=args.seed)
+    model, summary = train_all(data, args.work / "checkpoints", face_cfg, tongue_cfg, m2r_cfg)
+    summary.update(corpus_minutes=args.minutes, face=asdict(face_cfg), tongue=asdict(tongue_cfg), m2r=asdict(m2r_cfg),
+                   n_train_utterances=len(data.train), n_val_utterances=len(data.val))
+    out = save_bundle(model, args.out or args.work / "bundle", summary)
+    log(f"bundle written to {out}")
+    print(json.dumps(summary, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,223 @@
+"""Training of the face and tongue cVAEs, the face Mesh2Rig and the tongue Mesh2Rig.
+
+Each step takes chunks of consecutive frames, so every 8 ms bin of a chunk goes through the
+frequency stack once, not once per window that contains it. Every stage checkpoints on a timer
+and resumes from its last checkpoint, so a killed run continues where it stopped.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from .dataset import Utterance
+from .models import CVAE, FaceMesh2Rig
+from .progress import Progress
+
+Log = Callable[[str], None]
+
+
+@dataclass
+class CVAETrainConfig:
+    steps: int = 6000
+    chunks: int = 8             # chunks per step
+    chunk_frames: int = 16      # frames per chunk whose poses the encoder sees
+    lr: float = 1e-3
+    kl_weight: float = 0.01     # per nat, against the per-dimension MSE: keeps z to style, not phones
+    normal_weight: float = 1.0  # vertex-normal cosine loss (Eq. 6)
+    checkpoint_s: float = 120.0
+    observation_var: float = 0.5  # fixed variance of the Gaussian likelihood (Eq. 4), normalized units
+    seed: int = 0
+
+
+@dataclass
+class Batch:
+    feats: torch.Tensor    # (U, n_bins, 39) bins spanning each chunk's windows
+    windows: torch.Tensor  # (U, L + 4, 64) bin indices into feats for frames t0-2 .. t0+L+1
+    targets: torch.Tensor  # (U, L + 2, D) normalized offsets of frames t0 .. t0+L+1
+    quality: torch.Tensor  # (U,)
+
+
+def sample_batch(utts: list[Utterance], target: str, rng: np.random.Generator, chunks: int, frames: int) -> Batch:
+    """Random chunks of consecutive frames, utterances drawn in proportion to their length."""
+    usable = [u for u in utts if u.n_frames >= frames + 2]
+    weights = np.array([u.n_frames for u in usable], np.float64)
+    picks = rng.choice(len(usable), size=chunks, p=weights / weights.sum())
+    feats, wins, tgts, qual = [], [], [], []
+    for i in picks:
+        u = usable[i]
+        t0 = int(rng.integers(0, u.n_frames - frames - 1))
+        w = u.windows[t0:t0 + frames + 4]
+        lo = int(w.min())
+        feats.append(u.feats[lo:int(w.max()) + 1])
+        wins.append(w - lo)
+        tgts.append(getattr(u, target)[t0:t0 + frames + 2])
+        qual.append(u.quality)
+    n_bins = max(len(f) for f in feats)
+    feats = [np.pad(f, ((0, n_bins - len(f)), (0, 0))) for f in feats]
+    return Batch(torch.from_numpy(np.stack(feats)), torch.from_numpy(np.stack(wins)).long(),
+                 torch.from_numpy(np.stack(tgts)), torch.tensor(qual))
+
+
+def fan_triangles(indices: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """(F, 3) triangles from flat polygon corner indices and corner counts (fan from corner 0)."""
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    return np.array([(indices[s], indices[s + k], indices[s + k + 1])
+                     for s, c in zip(starts, counts) for k in range(1, c - 1)], np.int64)
+
+
+class NormalLoss:
+    """1 - mean cosine between predicted and true vertex normals (Eq. 6) over the moving vertices."""
+
+    def __init__(self, basis: np.ndarray, triangles: np.ndarray, active: np.ndarray, scale: float):
+        used = np.unique(triangles[np.isin(triangles, active).any(1)].ravel()) if len(active) else active
+        self.tris = torch.from_numpy(np.searchsorted(used, triangles[np.isin(triangles, used).all(1)])).long()
+        self.basis = torch.from_numpy(basis[used]).float()
+        self.slot = torch.from_numpy(np.searchsorted(used, active)).long()
+        self.measured = torch.from_numpy(np.isin(used, active))
+        self.scale = scale
+
+    def normals(self, offsets: torch.Tensor) -> torch.Tensor:
+        pos = self.basis.expand(len(offsets), -1, -1).clone()
+        pos[:, self.slot] = pos[:, self.slot] + offsets.reshape(len(offsets), -1, 3) * self.scale
+        a, b, c = (pos[:, self.tris[:, i]] for i in range(3))
+        face_n = torch.cross(b - a, c - a, dim=2)
+        vert_n = torch.zeros_like(pos)
+        for i in range(3):
+            vert_n.index_add_(1, self.tris[:, i], face_n)
+        return torch.nn.functional.normalize(vert_n[:, self.measured], dim=2)
+
+    def __call__(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        return 1 - (self.normals(pred) * self.normals(target)).sum(2).mean()
+
+
+def cvae_losses(model: CVAE, batch: Batch, cfg: CVAETrainConfig, normal_loss: NormalLoss | None,
+                ) -> dict[str, torch.Tensor]:
+    """Eq. 4-7 with temporal latent stability: z_t from frame t decodes frames t, t+1, t+2."""
+    u, rows = batch.windows.shape[:2]
+    n = rows - 4
+    codes = model.freq(batch.feats)
+    w = codes[torch.arange(u)[:, None, None], batch.windows]               # (U, L+4, bins, C)
+    enc = model.enc_time(w.flatten(0, 1)).reshape(u, rows, -1)
+    enc_ctx = enc.unfold(1, 3, 1)[:, :n].permute(0, 1, 3, 2).flatten(0, 1)  # (U*L, 3, T)
+    pose = batch.targets[:, :n].flatten(0, 1)
+    mu, logvar = model.encode_codes(enc_ctx, pose)
+    z = mu + torch.randn_like(mu) * (0.5 * logvar).exp()
+    cond = model.condition(z, batch.quality.repeat_interleave(n))
+    w5 = w.unfold(1, 5, 1)[:, :n].permute(0, 1, 4, 2, 3).flatten(0, 2)      # (U*L*5, bins, C)
+    dec = model.dec_time(w5, cond.repeat_interleave(5, 0)).reshape(u * n, 5, -1)
+    ctx = torch.stack([dec[:, j:j + 3] for j in range(3)], 1).flatten(0, 1)  # (U*L*3, 3, T)
+    pred = model.decode_codes(ctx).reshape(u * n, 3, -1)
+    tgt = batch.targets.unfold(1, 3, 1)[:, :n].permute(0, 1, 3, 2).flatten(0, 1)  # (U*L, 3, D)
+    mse = ((pred - tgt) ** 2).mean()
+    out = {
+        "mse": mse,
+        "nll": mse / (2 * cfg.observation_var),
+        "kl": 0.5 * (mu ** 2 + logvar.exp() - 1 - logvar).sum(1).mean(),
+    }
+    out["normal"] = normal_loss(pred[:, 0], tgt[:, 0]) if normal_loss is not None else torch.zeros(())
+    out["loss"] = out["nll"] + cfg.kl_weight * out["kl"] + cfg.normal_weight * out["normal"]
+    return out
+
+
+class Checkpoint:
+    """Model + optimizer + step + RNG state of one stage in a file of our own (weights-only load)."""
+
+    def __init__(self, path: Path, every_s: float = 120.0):
+        self.path, self.every_s, self.last = Path(path), every_s, time.monotonic()
+
+    def restore(self, module: torch.nn.Module, opt: torch.optim.Optimizer) -> tuple[int, dict | None]:
+        if not self.path.is_file():
+            return 0, None
+        state = torch.load(self.path, weights_only=True)
+        module.load_state_dict(state["model"])
+        opt.load_state_dict(state["opt"])
+        return int(state["step"]), state["rng"]
+
+    def maybe_save(self, module, opt, step: int, rng_state: dict, force: bool = False) -> None:
+        if not force and time.monotonic() - self.last < self.every_s:
+            return
+        tmp = self.path.with_suffix(".tmp")
+        torch.save({"model": module.state_dict(), "opt": opt.state_dict(), "step": step, "rng": rng_state}, tmp)
+        tmp.replace(self.path)
+        self.last = time.monotonic()
+
+
+def _rng_state(rng: np.random.Generator) -> dict:
+    return {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state()}
+
+
+def _set_rng_state(rng: np.random.Generator, state: dict | None) -> None:
+    if state:
+        rng.bit_generator.state = state["numpy"]
+        torch.set_rng_state(state["torch"])
+
+
+def train_cvae(model: CVAE, utts: list[Utterance], target: str, cfg: CVAETrainConfig, ckpt_path: Path,
+               normal_loss: NormalLoss | None = None, log: Log = print, name: str = "cvae") -> list[float]:
+    """Train (or resume) a cVAE on `target` ("face" or "tongue") offsets; returns the loss history."""
+    utts = [u for u in utts if getattr(u, target) is not None]
+    rng = np.random.default_rng(cfg.seed)
+    torch.manual_seed(cfg.seed)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    ckpt = Checkpoint(ckpt_path, cfg.checkpoint_s)
+    start, rng_state = ckpt.restore(model, opt)
+    _set_rng_state(rng, rng_state)
+    progress = Progress(name, cfg.steps, start, log)
+    history: list[float] = []
+    model.train()
+    for step in range(start, cfg.steps):
+        for group in opt.param_groups:  # cosine decay, a pure function of the step so resuming matches
+            group["lr"] = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / cfg.steps))
+        losses = cvae_losses(model, sample_batch(utts, target, rng, cfg.chunks, cfg.chunk_frames), cfg, normal_loss)
+        opt.zero_grad()
+        losses["loss"].backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+        opt.step()
+        history.append(float(losses["loss"].detach()))
+        progress.update(step + 1, {k: float(v.detach()) for k, v in losses.items()})
+        ckpt.maybe_save(model, opt, step + 1, _rng_state(rng), force=step + 1 == cfg.steps)
+    model.eval()
+    return history
+
+
+@dataclass
+class Mesh2RigTrainConfig:
+    steps: int = 4000
+    batch: int = 256
+    lr: float = 1e-3
+    sigma: float = 0.3  # additive Gaussian input noise (paper 3.2, Table 3)
+    checkpoint_s: float = 120.0
+    seed: int = 0
+
+
+def train_face_mesh2rig(m2r: FaceMesh2Rig, offsets: np.ndarray, rig_values: np.ndarray,
+                        cfg: Mesh2RigTrainConfig, ckpt_path: Path, log: Log = print) -> list[float]:
+    """MSE from noisy normalized offsets (N, D) to rig values (N, P)."""
+    x, y = torch.from_numpy(offsets), torch.from_numpy(rig_values)
+    rng = np.random.default_rng(cfg.seed)
+    torch.manual_seed(cfg.seed)
+    opt = torch.optim.Adam(m2r.parameters(), lr=cfg.lr)
+    ckpt = Checkpoint(ckpt_path, cfg.checkpoint_s)
+    start, rng_state = ckpt.restore(m2r, opt)
+    _set_rng_state(rng, rng_state)
+    progress = Progress(f"face Mesh2Rig σ={cfg.sigma}", cfg.steps, start, log)
+    history = []
+    m2r.train()
+    for step in range(start, cfg.steps):
+        idx = torch.from_numpy(rng.integers(0, len(x), cfg.batch))
+        xb = x[idx] + cfg.sigma * torch.randn(len(idx), x.shape[1])
+        loss = ((m2r(xb) - y[idx]) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        history.append(float(loss.detach()))
+        progress.update(step + 1, {"mse": float(loss.detach())})
+        ckpt.maybe_save(m2r, opt, step + 1, _rng_state(rng), force=step + 1 == cfg.steps)
+    m2r.eval()
+    return history

@@ -1,0 +1,16 @@
+"""bpy UI: the sidebar panel and the add-on preferences."""
+import bpy
+
+from . import preferences, sidebar
+
+CLASSES = (preferences.Voice2FacePreferences, sidebar.VOICE2FACE_PT_main)
+
+
+def register() -> None:
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+
+
+def unregister() -> None:
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)

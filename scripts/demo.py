@@ -1,0 +1,96 @@
+"""Demo: the template head speaks the bundled sample line.
+
+    ./dev demo [--out out/demo] [--fps 24]
+    blender --background --python scripts/demo.py -- [--out out/demo] [--fps 24]
+
+Builds a scene with the template head, adds samples/sample_line.wav as a sound strip, runs
+Generate Lip Sync, saves a .blend, and writes a contact sheet and a curve plot.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE = ROOT / "samples" / "sample_line.wav"
+
+
+def import_addon():
+    """Import this checkout as package `voice2face` (Blender's name for it) and register it."""
+    link_dir = Path(tempfile.mkdtemp(prefix="v2f-demo-pkg-"))
+    (link_dir / "voice2face").symlink_to(ROOT)
+    sys.path.insert(0, str(link_dir))
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import voice2face
+    voice2face.register()
+    return voice2face
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=ROOT / "out" / "demo")
+    ap.add_argument("--fps", type=int, default=24, help="scene frame rate (the model runs at 30 and is retimed)")
+    args = ap.parse_args(argv)
+    os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="v2f-demo-blender-"))
+    import bpy
+    import_addon()
+    import preview
+    from voice2face.core import channels
+    from voice2face.operators import keying, targets
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = args.fps, 1.0
+    bpy.ops.voice2face.add_template_head()
+    head = bpy.context.view_layer.objects.active
+    se = scene.sequence_editor_create()
+    start = 1
+    strip = se.strips.new_sound("sample_line", str(SAMPLE), 1, start)
+    se.active_strip = strip
+    scene.frame_start, scene.frame_end = strip.frame_final_start, strip.frame_final_end - 1
+    with bpy.context.temp_override(object=head, active_object=head, selected_objects=[head]):
+        bpy.ops.voice2face.generate_lipsync()
+    args.out.mkdir(parents=True, exist_ok=True)
+    blend = args.out / "demo.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    print(f"scene saved: {blend}")
+
+    phones = json.loads(SAMPLE.with_suffix(".json").read_text())["phones"]
+    character = targets.character_from(scene.voice2face, bpy.context)
+    frames = list(range(strip.frame_final_start, strip.frame_final_end))
+    curves = read_channels(keying, targets, character, frames)
+    text = json.loads(SAMPLE.with_suffix(".json").read_text())["text"]
+    plot = preview.curve_plot(frames, curves, phones, start, args.fps, f'"{text}" — rig curves at {args.fps} fps',
+                              args.out / "curves.png")
+    print(f"curve plot: {plot}")
+    preview.setup_camera(scene, head)
+    picks = preview.pick_frames(phones, start, args.fps)
+    images = preview.render_frames(scene, [f for f, _ in picks])
+    sheet = preview.contact_sheet(images, [f"f{f} /{p}/" for f, p in picks],
+                                  f'"{text}" ({args.fps} fps; /p b m/ in red)', args.out / "contact_sheet.png")
+    print(f"contact sheet: {sheet}")
+    missing = [c for c in channels.FACE_CHANNELS if c not in curves]
+    return 1 if missing else 0
+
+
+def read_channels(keying, targets, character, frames) -> dict:
+    """Channel name -> keyed values at `frames`, read back from the generated Action."""
+    chans, _ = targets.resolve_targets(character)
+    cache: dict = {}
+    out = {}
+    for t in chans:
+        if t.idb.as_pointer() not in cache:
+            cache[t.idb.as_pointer()] = keying.read_curves(t.idb, frames)
+        values = cache[t.idb.as_pointer()].get((t.data_path, t.index))
+        if values is not None:
+            out[t.channel] = values / t.scale
+    return out
+
+
+if __name__ == "__main__":
+    argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+    sys.exit(main(argv))

@@ -1,0 +1,242 @@
+"""The add-on in Blender (bpy, background mode): registration, template head, Generate Lip Sync."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import soundfile as sf
+
+bpy = pytest.importorskip("bpy")
+
+import voice2face  # noqa: E402
+from voice2face.core import channels, metrics  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE = ROOT / "samples" / "sample_line.wav"
+
+
+@pytest.fixture(scope="module", autouse=True)
+def addon():
+    voice2face.register()
+    yield voice2face
+    voice2face.unregister()
+
+
+@pytest.fixture
+def scene():
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    sc = bpy.context.scene
+    sc.render.fps, sc.render.fps_base = 24, 1.0
+    return sc
+
+
+def add_head():
+    bpy.ops.voice2face.add_template_head()
+    return bpy.data.objects["V2F_Head"]
+
+
+def add_strip(scene, path, start=1, name="line"):
+    se = scene.sequence_editor_create()
+    strip = se.strips.new_sound(name, str(path), 1, start)
+    se.active_strip = strip
+    return strip
+
+
+def generate(obj=None, **kw):
+    obj = obj if obj is not None else bpy.context.view_layer.objects.active
+    with bpy.context.temp_override(object=obj, active_object=obj, selected_objects=[obj] if obj else []):
+        return bpy.ops.voice2face.generate_lipsync(**kw)
+
+
+def keyed(idb):
+    """{(data_path, index): (frames, values)} of the datablock's assigned slot."""
+    from bpy_extras import anim_utils
+    ad = idb.animation_data
+    cb = anim_utils.action_get_channelbag_for_slot(ad.action, ad.action_slot)
+    out = {}
+    for fc in cb.fcurves:
+        co = np.empty(2 * len(fc.keyframe_points), np.float32)
+        fc.keyframe_points.foreach_get("co", co)
+        out[(fc.data_path, fc.array_index)] = (co[0::2], co[1::2])
+    return out
+
+
+def face_rig_from_keys(head, rig):
+    """Template face rig values per keyed frame, read back from the generated keys."""
+    shape = keyed(head.data.shape_keys)
+    jaw = keyed(rig)[('pose.bones["jaw"].rotation_euler', 0)]
+    frames = jaw[0]
+    values = np.zeros((len(frames), len(channels.FACE_CHANNELS)), np.float32)
+    for i, name in enumerate(channels.FACE_CHANNELS):
+        if name == channels.JAW_CHANNEL:
+            values[:, i] = jaw[1] / channels.JAW_MAX_ANGLE
+        else:
+            values[:, i] = shape[(f'key_blocks["{name}"].value', 0)][1]
+    return frames, values
+
+
+def snapshot():
+    """What a refused operation must leave untouched."""
+    def action_of(idb):
+        ad = getattr(idb, "animation_data", None)
+        return ad.action.name if ad and ad.action else None
+    return (
+        sorted(o.name for o in bpy.data.objects),
+        sorted((a.name, a.use_fake_user) for a in bpy.data.actions),
+        {o.name: action_of(o) for o in bpy.data.objects},
+        {k.name: ([b.value for b in k.key_blocks], action_of(k)) for k in bpy.data.shape_keys},
+        {o.name: [(tuple(b.rotation_euler), b.rotation_mode) for b in o.pose.bones]
+         for o in bpy.data.objects if o.type == "ARMATURE"},
+    )
+
+
+def test_register_unregister_register_leaves_nothing_behind():
+    voice2face.unregister()
+    assert not hasattr(bpy.types.Scene, "voice2face")
+    assert not hasattr(bpy.types, "VOICE2FACE_OT_generate_lipsync")
+    assert not hasattr(bpy.types, "VOICE2FACE_PT_main")
+    voice2face.register()
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    assert bpy.ops.voice2face.add_template_head() == {"FINISHED"}
+
+
+def test_template_head_becomes_the_active_target(scene):
+    head = add_head()
+    s = scene.voice2face
+    assert bpy.context.view_layer.objects.active == head
+    assert (s.head, s.tongue.name, s.rig.name) == (head, "V2F_Tongue", "V2F_Rig")
+    assert {"lip_upper_center", "lip_lower_center"} <= set(head.vertex_groups.keys())
+    assert set(channels.FACE_SHAPE_KEYS) <= set(head.data.shape_keys.key_blocks.keys())
+    assert set(channels.TONGUE_CHANNELS) <= set(s.tongue.data.shape_keys.key_blocks.keys())
+
+
+@pytest.mark.parametrize("fps,fps_base", [(24, 1.0), (25, 1.0), (30, 1.0), (60, 1.0), (30000, 1001.0)])
+def test_keys_cover_the_trimmed_strip_at_the_scene_rate_and_match_the_model(scene, fps, fps_base):
+    from voice2face.core.audio import load_audio
+    from voice2face.core.inference import generate as model_generate
+    from voice2face.operators.lipsync import model_frames_at
+    from voice2face.weights_io.bundle import cached_bundle
+    scene.render.fps, scene.render.fps_base = fps, fps_base
+    head = add_head()
+    strip = add_strip(scene, SAMPLE, start=11)
+    strip.frame_final_start = 11 + int(0.5 * fps / fps_base)  # trim the first half second
+    assert generate(head) == {"FINISHED"}
+    frames, values = face_rig_from_keys(head, scene.voice2face.rig)
+    assert frames[0] == strip.frame_final_start and frames[-1] == strip.frame_final_end - 1
+    assert np.all(np.diff(frames) == 1)
+    times = (frames - strip.frame_start) * fps_base / fps
+    model = cached_bundle()
+    curves = model_generate(model, load_audio(SAMPLE), model.presets["neutral"])
+    expected = model_frames_at(curves.face, times)
+    assert np.abs(values - expected).max() < 1e-4
+    tongue = keyed(scene.voice2face.tongue.data.shape_keys)
+    assert len(tongue) == len(channels.TONGUE_CHANNELS)
+    assert all(len(f) == len(frames) for f, _ in tongue.values())
+    action = head.data.shape_keys.animation_data.action
+    assert action.name == "V2F_line"
+    assert scene.voice2face.rig.animation_data.action == action
+
+
+def test_lips_close_on_bilabials_and_open_on_vowels(scene):
+    scene.render.fps = 30
+    head = add_head()
+    add_strip(scene, SAMPLE, start=1)
+    generate(head)
+    frames, values = face_rig_from_keys(head, scene.voice2face.rig)
+    gap = metrics.lip_gap(values)
+    phones = [(p["start"], p["end"], p["phone"]) for p in json.loads(SAMPLE.with_suffix(".json").read_text())["phones"]]
+    scores = metrics.closure_scores(gap, phones)
+    assert scores.event_recall >= 0.6, scores
+    vowels = [(s, e) for s, e, p in phones if p in ("aa", "ae", "ao", "ey", "uw", "eh", "er")]
+    vowel_gap = np.mean([gap[int((s + e) / 2 * 30)] for s, e in vowels])
+    assert vowel_gap > 0.004, f"mean lip gap on vowels {vowel_gap * 1000:.1f} mm"
+
+
+def test_second_run_replaces_only_its_own_action(scene):
+    head = add_head()
+    key = head.data.shape_keys
+    mine = bpy.data.actions.new("MyFaceTake")  # the user's own take, assigned to the face
+    key.animation_data_create().action = mine
+    other = bpy.data.actions.new("Unrelated")
+    other.use_fake_user = True
+    add_strip(scene, SAMPLE)
+    generate(head)
+    first = {a.name for a in bpy.data.actions}
+    generate(head)
+    assert {a.name for a in bpy.data.actions} == first == {"MyFaceTake", "Unrelated", "V2F_line"}
+    assert bpy.data.actions["MyFaceTake"].use_fake_user, "the user's take must survive saving"
+    assert key.animation_data.action.name == "V2F_line"
+
+
+def test_generate_is_undoable():
+    assert "UNDO" in bpy.types.VOICE2FACE_OT_generate_lipsync.bl_options
+    assert "UNDO" in bpy.types.VOICE2FACE_OT_add_template_head.bl_options
+
+
+def _corrupt(path):
+    path.write_bytes(b"RIFF\x10\x00\x00\x00WAVEfmt garbage" + os.urandom(64))
+
+
+@pytest.mark.parametrize("case", ["no_strip", "color_strip", "no_head", "head_without_channels",
+                                  "corrupt_audio", "missing_audio", "silent_audio"])
+def test_refused_inputs_say_why_and_change_nothing(scene, tmp_path, case):
+    head = add_head()
+    wav = tmp_path / "line.wav"
+    sf.write(wav, sf.read(SAMPLE)[0], 16000)
+    target = head
+    if case == "color_strip":
+        se = scene.sequence_editor_create()
+        se.active_strip = se.strips.new_effect("color", "COLOR", 1, 1, length=20)
+    elif case != "no_strip":
+        add_strip(scene, wav)
+    if case == "no_head":
+        bpy.context.view_layer.objects.active = None
+        scene.voice2face.head = None
+        target = None
+    elif case == "head_without_channels":
+        bpy.ops.mesh.primitive_cube_add()
+        target = bpy.context.active_object
+        scene.voice2face.head, scene.voice2face.tongue, scene.voice2face.rig = target, None, None
+    elif case == "corrupt_audio":
+        _corrupt(wav)
+    elif case == "missing_audio":
+        wav.unlink()
+    elif case == "silent_audio":
+        sf.write(wav, np.zeros(32000, np.float32), 16000)
+    before = snapshot()
+    with pytest.raises(RuntimeError) as err:
+        generate(target)
+    words = {"no_strip": "sound strip", "color_strip": "not a sound strip", "no_head": "No head",
+             "head_without_channels": "none of the model's channels", "corrupt_audio": "line.wav",
+             "missing_audio": "does not exist", "silent_audio": "silence"}[case]
+    assert words in str(err.value)
+    assert snapshot() == before
+
+
+PACKAGED_RUN = """
+import sys, bpy
+bpy.ops.extensions.package_install_files(filepath=sys.argv[1], repo="user_default", enable_on_install=True)
+bpy.ops.voice2face.add_template_head()
+head = bpy.context.view_layer.objects.active
+se = bpy.context.scene.sequence_editor_create()
+se.active_strip = se.strips.new_sound("line", sys.argv[2], 1, 1)
+with bpy.context.temp_override(object=head, active_object=head, selected_objects=[head]):
+    print(bpy.ops.voice2face.generate_lipsync())
+print("PACKAGE", bpy.context.preferences.addons.keys())
+"""
+
+
+def test_extension_zip_installs_and_generates(tmp_path):
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("v2f_package", ROOT / "scripts" / "package.py")
+    package = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(package)
+    zip_path = package.build(tmp_path / "dist")
+    env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender")}
+    proc = subprocess.run([sys.executable, "-c", PACKAGED_RUN, str(zip_path), str(SAMPLE)], env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert "{'FINISHED'}" in proc.stdout, proc.stdout + proc.stderr
+    assert "bl_ext.user_default.voice2face" in proc.stdout

@@ -1,0 +1,159 @@
+"""cVAE, Mesh2Rig and training: the per-bin inference path, falling loss, resume after a kill."""
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from scipy.ndimage import gaussian_filter1d
+
+from voice2face.core import features
+from voice2face.core.dataset import Utterance
+from voice2face.core.inference import decode_offsets
+from voice2face.core.models import CVAE, CVAEConfig, FaceMesh2Rig
+from voice2face.core.tongue_mesh2rig import TongueMesh2Rig
+from voice2face.weights_io.bundle import MANIFEST, TENSORS, BundleError, load_bundle, save_bundle
+from voice2face.core.training import (CVAETrainConfig, Mesh2RigTrainConfig, train_cvae,
+                                      train_face_mesh2rig)
+
+D = 12
+
+
+def synthetic_utterances(n: int = 6, seed: int = 0) -> list[Utterance]:
+    """Speech-like inputs whose pose is a fixed function of the bin under each frame: learnable."""
+    rng = np.random.default_rng(seed)
+    proj = rng.normal(size=(features.N_FEATURES, D)).astype(np.float32)
+    utts = []
+    for i in range(n):
+        n_frames = 40 + 7 * i
+        n_bins = 200 + int(n_frames * 4.2)
+        # smooth in time, as speech features are
+        feats = (3 * gaussian_filter1d(rng.normal(size=(n_bins, features.N_FEATURES)), 4, axis=0)).astype(np.float32)
+        windows = features.window_indices(n_frames, features.padding_offset())
+        centre = windows[2:, features.WINDOW_BINS // 2]
+        face = np.tanh(feats[centre] @ proj / 6).astype(np.float32)
+        utts.append(Utterance(f"u{i}", "s0", 0, feats, windows, np.zeros((n_frames, 3), np.float32), None, face))
+    return utts
+
+
+def small_cvae() -> CVAE:
+    return CVAE(CVAEConfig(out_dim=D, freq_channels=16, time_channels=16, lstm_hidden=24, fc_hidden=32, z_dim=4))
+
+
+def test_per_bin_decoding_equals_per_window_decoding():
+    torch.manual_seed(0)
+    model = small_cvae().eval()
+    u = synthetic_utterances(1)[0]
+    feats, windows = torch.from_numpy(u.feats), torch.from_numpy(u.windows).long()
+    z = torch.randn(4)
+    with torch.no_grad():
+        fast = decode_offsets(model, feats, windows, z)
+        cond = model.condition(z[None], torch.tensor([0]))
+        slow = []
+        for t in range(u.n_frames):  # each window straight from the raw features, frame by frame
+            codes = torch.stack([model.dec_time(model.freq(feats[windows[t + j]])[None], cond)[0] for j in range(3)])
+            slow.append(model.decode_codes(codes[None])[0])
+    assert fast.shape == (u.n_frames, D)
+    assert torch.allclose(fast, torch.stack(slow), atol=1e-5)
+
+
+def test_cvae_training_loss_falls(tmp_path):
+    torch.manual_seed(0)
+    model = small_cvae()
+    utts = synthetic_utterances()
+    cfg = CVAETrainConfig(steps=150, chunks=4, chunk_frames=8, lr=3e-3)
+    hist = train_cvae(model, utts, "face", cfg, ckpt_path=tmp_path / "loss.pt", log=lambda m: None)
+    assert np.mean(hist[-20:]) < 0.8 * np.mean(hist[:20])
+
+
+KILLED_RUN = """
+import sys
+import torch
+from test_models_training import CVAETrainConfig, small_cvae, synthetic_utterances, train_cvae
+torch.manual_seed(0)
+train_cvae(small_cvae(), synthetic_utterances(), "face", CVAETrainConfig(steps=200, chunks=2, chunk_frames=8,
+           checkpoint_s=0.0), sys.argv[1], log=lambda m: None)
+"""
+
+
+def test_cvae_training_resumes_after_kill(tmp_path):
+    """SIGKILL a training process mid-run; resuming ends with the weights of an uninterrupted run."""
+    cfg = CVAETrainConfig(steps=200, chunks=2, chunk_frames=8, checkpoint_s=0.0)
+    ckpt = tmp_path / "killed.pt"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), *sys.path])}
+    proc = subprocess.Popen([sys.executable, "-c", KILLED_RUN, str(ckpt)], env=env)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if ckpt.exists() and torch.load(ckpt, weights_only=True)["step"] >= 20:
+            proc.kill()
+            break
+        time.sleep(0.05)
+    proc.wait()
+    killed_at = torch.load(ckpt, weights_only=True)["step"]
+    assert 20 <= killed_at < cfg.steps, "the run should have been killed part-way"
+
+    torch.manual_seed(0)
+    straight = small_cvae()
+    train_cvae(straight, synthetic_utterances(), "face", cfg, tmp_path / "straight.pt", log=lambda m: None)
+    resumed = small_cvae()
+    train_cvae(resumed, synthetic_utterances(), "face", cfg, ckpt, log=lambda m: None)
+    for (k, a), b in zip(straight.state_dict().items(), resumed.state_dict().values()):
+        assert torch.allclose(a, b, atol=1e-6), k
+
+
+def test_face_mesh2rig_learns_a_linear_rig(tmp_path):
+    rng = np.random.default_rng(0)
+    rig = rng.uniform(0, 1, size=(2000, 5)).astype(np.float32)
+    basis = rng.normal(size=(5, 30)).astype(np.float32)
+    m2r = FaceMesh2Rig(30, 5, hidden=64)
+    train_face_mesh2rig(m2r, rig @ basis, rig, Mesh2RigTrainConfig(steps=800, sigma=0.0), tmp_path / "m.pt",
+                        log=lambda m: None)
+    with torch.no_grad():
+        pred = m2r(torch.from_numpy(rig[:200] @ basis)).numpy()
+    assert np.sqrt(np.mean((pred - rig[:200]) ** 2)) < 0.05
+
+
+def test_tongue_mesh2rig_inverts_a_cubic_rig_and_clips():
+    rng = np.random.default_rng(1)
+    rig = rng.uniform(0, 1, size=(3000, 3))
+    basis = rng.normal(size=(3, 40))
+    offsets = rig @ basis + 0.3 * (rig ** 2) @ basis
+    m2r = TongueMesh2Rig.fit(offsets, rig, n_components=3)
+    assert np.abs(m2r(offsets[:100]) - rig[:100]).max() < 0.02
+    extreme = m2r(offsets[:10] * 5)
+    assert (extreme >= m2r.lo - 1e-6).all() and (extreme <= m2r.hi + 1e-6).all()
+    again = TongueMesh2Rig.from_arrays(m2r.to_arrays())
+    assert np.allclose(again(offsets[:5]), m2r(offsets[:5]), atol=1e-4)
+
+
+@pytest.mark.parametrize("bad", ["pickle", "truncated", "version", "shape"])
+def test_bundle_loading_refuses_damaged_files(tmp_path, bad, tiny_model):
+    folder = save_bundle(tiny_model, tmp_path / "b")
+    if bad == "pickle":
+        torch.save({"x": torch.zeros(1)}, folder / TENSORS)
+    elif bad == "truncated":
+        data = (folder / TENSORS).read_bytes()
+        (folder / TENSORS).write_bytes(data[: len(data) // 2])
+    elif bad == "version":
+        text = (folder / MANIFEST).read_text().replace('"format_version": 1', '"format_version": 99')
+        (folder / MANIFEST).write_text(text)
+    else:
+        text = (folder / MANIFEST).read_text().replace('"fc_hidden": 32', '"fc_hidden": 33')
+        (folder / MANIFEST).write_text(text)
+    with pytest.raises(BundleError) as err:
+        load_bundle(folder)
+    assert str(folder) in str(err.value)
+
+
+def test_bundle_round_trip_gives_identical_curves(tmp_path, tiny_model):
+    from voice2face.core.inference import generate
+    t = np.arange(16000) / 16000
+    speech = (0.3 * np.sin(2 * np.pi * 180 * t) * (np.sin(2 * np.pi * 2 * t) > 0)).astype(np.float32)
+    loaded = load_bundle(save_bundle(tiny_model, tmp_path / "b"))
+    a, b = generate(tiny_model, speech), generate(loaded, speech)
+    assert a.face.shape == (30, 23) and a.tongue.shape == (30, 5)
+    assert np.array_equal(a.face, b.face) and np.array_equal(a.tongue, b.tongue)
+    assert np.array_equal(loaded.presets["neutral"], tiny_model.presets["neutral"])

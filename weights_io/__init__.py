@@ -1,0 +1,1 @@
+"""Model bundles and latent presets: format, validation, the bundled files."""
