@@ -158,16 +158,23 @@ def _set_rng_state(rng: np.random.Generator, state: dict | None) -> None:
         torch.set_rng_state(state["torch"])
 
 
+def _start_or_resume(module: torch.nn.Module, lr: float, seed: int, ckpt_path: Path, every_s: float
+                     ) -> tuple[np.random.Generator, torch.optim.Optimizer, Checkpoint, int]:
+    """Seeded RNGs and Adam, restored from the stage's checkpoint when there is one."""
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    opt = torch.optim.Adam(module.parameters(), lr=lr)
+    ckpt = Checkpoint(ckpt_path, every_s)
+    start, rng_state = ckpt.restore(module, opt)
+    _set_rng_state(rng, rng_state)
+    return rng, opt, ckpt, start
+
+
 def train_cvae(model: CVAE, utts: list[Utterance], target: str, cfg: CVAETrainConfig, ckpt_path: Path,
                normal_loss: NormalLoss | None = None, log: Log = print, name: str = "cvae") -> list[float]:
     """Train (or resume) a cVAE on `target` ("face" or "tongue") offsets; returns the loss history."""
     utts = [u for u in utts if getattr(u, target) is not None]
-    rng = np.random.default_rng(cfg.seed)
-    torch.manual_seed(cfg.seed)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    ckpt = Checkpoint(ckpt_path, cfg.checkpoint_s)
-    start, rng_state = ckpt.restore(model, opt)
-    _set_rng_state(rng, rng_state)
+    rng, opt, ckpt, start = _start_or_resume(model, cfg.lr, cfg.seed, ckpt_path, cfg.checkpoint_s)
     progress = Progress(name, cfg.steps, start, log)
     history: list[float] = []
     model.train()
@@ -200,12 +207,7 @@ def train_face_mesh2rig(m2r: FaceMesh2Rig, offsets: np.ndarray, rig_values: np.n
                         cfg: Mesh2RigTrainConfig, ckpt_path: Path, log: Log = print) -> list[float]:
     """MSE from noisy normalized offsets (N, D) to rig values (N, P)."""
     x, y = torch.from_numpy(offsets), torch.from_numpy(rig_values)
-    rng = np.random.default_rng(cfg.seed)
-    torch.manual_seed(cfg.seed)
-    opt = torch.optim.Adam(m2r.parameters(), lr=cfg.lr)
-    ckpt = Checkpoint(ckpt_path, cfg.checkpoint_s)
-    start, rng_state = ckpt.restore(m2r, opt)
-    _set_rng_state(rng, rng_state)
+    rng, opt, ckpt, start = _start_or_resume(m2r, cfg.lr, cfg.seed, ckpt_path, cfg.checkpoint_s)
     progress = Progress(f"face Mesh2Rig σ={cfg.sigma}", cfg.steps, start, log)
     history = []
     m2r.train()

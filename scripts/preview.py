@@ -14,6 +14,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+BILABIALS = ("p", "b", "m")
 BILABIAL_SHADE = "#ffd6d6"
 PLOTTED = ("jawOpen", "mouthClose", "mouthPressLeft", "mouthFunnel", "mouthPucker", "mouthSmileLeft",
            "tongueTipUp", "tongueBackUp")
@@ -51,15 +52,15 @@ def render_frames(scene, frames: list[int]) -> list[np.ndarray]:
     return out
 
 
-def pick_frames(phones: list[dict], strip_start: int, fps: float, n: int = 16) -> list[tuple[int, str]]:
-    """Frames at phone centres across the line, every /p b m/ kept, thinned evenly to about n."""
+def pick_frames(phones: list[dict], strip_start: int, fps: float, n: int = 24) -> list[tuple[int, str]]:
+    """Frames at phone centres: every /p b m/, as many vowels, and the pauses, thinned evenly to n."""
     centres = [(int(round(strip_start + fps * (p["start"] + p["end"]) / 2)), p["phone"]) for p in phones]
-    must = [c for c in centres if c[1] in ("p", "b", "m")]
-    rest = [c for c in centres if c not in must]
-    keep = max(0, n - len(must))
-    step = max(1, len(rest) // max(keep, 1))
-    chosen = sorted(set(must + rest[::step][:keep]))
-    return chosen
+    bilabial = [c for c in centres if c[1] in BILABIALS]
+    vowels = [c for c in centres if c[1][0] in "aeiou"]
+    pauses = [c for c in centres if c[1] == "pau"]
+    vowels = vowels[::max(1, len(vowels) // max(1, len(bilabial)))]
+    chosen = sorted(set(bilabial + vowels + pauses))
+    return [chosen[i] for i in np.linspace(0, len(chosen) - 1, min(n, len(chosen))).round().astype(int)]
 
 
 def contact_sheet(images: list[np.ndarray], labels: list[str], title: str, path: Path, cols: int = 8) -> Path:
@@ -69,8 +70,8 @@ def contact_sheet(images: list[np.ndarray], labels: list[str], title: str, path:
         ax.axis("off")
     for ax, img, label in zip(axes.ravel(), images, labels):
         ax.imshow(img)
-        ax.set_title(label, fontsize=11, y=-0.14, color="crimson" if "/p/" in label or "/b/" in label
-                     or "/m/" in label else "black")
+        bilabial = any(f"/{b}/" in label for b in BILABIALS)
+        ax.set_title(label, fontsize=11, y=-0.14, color="crimson" if bilabial else "black")
     fig.suptitle(title, fontsize=12)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
@@ -84,7 +85,7 @@ def curve_plot(frames: np.ndarray, curves: dict[str, np.ndarray], phones: list[d
     fig, ax = plt.subplots(figsize=(14, 4.5))
     for p in phones:
         a, b = strip_start + fps * p["start"], strip_start + fps * p["end"]
-        if p["phone"] in ("p", "b", "m"):
+        if p["phone"] in BILABIALS:
             ax.axvspan(a, b, color=BILABIAL_SHADE, lw=0)
         ax.text((a + b) / 2, 1.04, p["phone"], ha="center", fontsize=7, transform=ax.get_xaxis_transform())
     for name in PLOTTED:
