@@ -31,14 +31,25 @@ def find_rig(head: bpy.types.Object) -> bpy.types.Object | None:
     return parent if parent is not None and parent.type == "ARMATURE" else None
 
 
+def find_tongue(rig: bpy.types.Object | None) -> bpy.types.Object | None:
+    """A mesh named like a tongue that the same armature deforms (or parents)."""
+    if rig is None:
+        return None
+    for obj in bpy.data.objects:
+        if obj.type == "MESH" and "tongue" in obj.name.lower() and (obj.parent == rig or find_rig(obj) == rig):
+            return obj
+    return None
+
+
 def character_from(settings, context) -> Character:
-    """The head from the panel (or the active object), its tongue and armature."""
+    """The head from the panel (or the active object), its tongue and armature (set, or found)."""
     head = settings.head or context.active_object
     if head is None or head.type != "MESH":
         what = "nothing is selected" if head is None else f"'{head.name}' is a {head.type.lower()}"
         raise LookupError(f"No head to animate: {what}. Select the character's head mesh "
                           "(or add one with Add Template Head) and set it in the Voice2Face panel")
-    return Character(head, settings.tongue, settings.rig or find_rig(head))
+    rig = settings.rig or find_rig(head)
+    return Character(head, settings.tongue or find_tongue(rig), rig)
 
 
 def _shape_key_targets(obj: bpy.types.Object | None, names: tuple[str, ...]) -> list[ChannelTarget]:

@@ -155,6 +155,32 @@ def test_lips_close_on_bilabials_and_open_on_vowels(scene):
     assert vowel_gap > 0.004, f"mean lip gap on vowels {vowel_gap * 1000:.1f} mm"
 
 
+def test_a_users_head_finds_its_armature_and_tongue(scene):
+    head = add_head()
+    for obj, name in ((head, "MyHead"), (scene.voice2face.tongue, "MyTongue"), (scene.voice2face.rig, "MyRig")):
+        obj.name = name
+    s = scene.voice2face
+    s.head = s.tongue = s.rig = None  # nothing set in the panel: found from the Armature modifier
+    add_strip(scene, SAMPLE)
+    assert generate(head) == {"FINISHED"}
+    assert ('pose.bones["jaw"].rotation_euler', 0) in keyed(bpy.data.objects["MyRig"])
+    assert len(keyed(bpy.data.objects["MyTongue"].data.shape_keys)) == len(channels.TONGUE_CHANNELS)
+
+
+def test_an_arkit_head_without_bones_gets_its_jaw_on_the_jawopen_shape_key(scene):
+    bpy.ops.mesh.primitive_monkey_add()
+    head = bpy.context.active_object
+    head.shape_key_add(name="Basis")
+    for name in ("jawOpen", "mouthClose", "mouthSmileLeft"):
+        head.shape_key_add(name=name)
+    add_strip(scene, SAMPLE)
+    assert generate(head) == {"FINISHED"}
+    curves = keyed(head.data.shape_keys)
+    assert {p for p, _ in curves} == {f'key_blocks["{n}"].value' for n in ("jawOpen", "mouthClose", "mouthSmileLeft")}
+    jaw = curves[('key_blocks["jawOpen"].value', 0)][1]
+    assert 0 <= jaw.min() and jaw.max() <= 1 and jaw.max() > jaw.min()
+
+
 def test_second_run_replaces_only_its_own_action(scene):
     head = add_head()
     key = head.data.shape_keys
