@@ -17,6 +17,7 @@ import numpy as np
 
 from . import phonemes as ph
 from .channels import FACE_CHANNELS, FPS, JAW_CHANNEL, TONGUE_CHANNELS
+from .template_head import CLOSE_SEAL_JAW
 
 Segment = tuple[float, float, str]
 
@@ -32,7 +33,7 @@ RIGHT = [i for i, c in enumerate(FACE_CHANNELS) if c.endswith("Right")]
 CORE_SPEECH = 0.5  # share of a phone's duration over which its dominance is flat
 CUTOFF_S = 0.18  # dominance reaches exactly 0 this far from a phone's core: pauses can rest
 REST_DOMINANCE = 1e-4  # the rest pose's weak, ever-present pull (keeps the blend defined)
-HOLD_RAMP_S = 0.06  # ramp in/out of a lip constraint
+HOLD_RAMP_S = 0.045  # ramp in/out of a lip constraint
 LOUD_GAIN = 0.25  # max relative change of jaw/articulation with loudness
 LOUD_DB_SPAN = 10.0  # dB from the speech median that gives the full LOUD_GAIN
 
@@ -183,14 +184,24 @@ def perform(
         others = [i for i in range(len(FACE_CHANNELS)) if i not in (JAW, CLOSE)]
         face[:, others] *= (1.0 + 0.5 * (gain - 1.0))[:, None]
 
+    # the seal comes from the lip constraints alone: blended by dominance it would leak into neighbours
+    face[:, CLOSE] = 0.0
     # bilabials last: a seal wins over a neighbouring /f v/ (as in "up from")
     constrained = sorted(((p in ph.BILABIALS, s, e, sp, target)
                           for (s, e, p), sp, target in zip(segs, specs, face_t) if sp.keys), key=lambda c: c[0])
     for _, s, e, sp, target in constrained:
-        w = _hold_window(t, s, e, style.anticipation_s / 2)[:, None]
+        w = _hold_window(t, s, e, 0.0)[:, None]  # acoustically, the closure is the segment: no lead
         k = [_CI[c] for c in sp.keys]
         face[:, k] = (1 - w) * face[:, k] + w * target[k]
+    face[:, CLOSE] = seal_to_mouth_close(face[:, CLOSE], face[:, JAW])
     return np.clip(face, 0, 1).astype(np.float32), np.clip(tongue, 0, 1).astype(np.float32)
+
+
+def seal_to_mouth_close(seal: np.ndarray, jaw_open: np.ndarray) -> np.ndarray:
+    """Phone targets give mouthClose as a seal fraction (1 = lips meet); the rig's mouthClose,
+    as in ARKit, is relative to the jaw: it cancels the opening of jawOpen = CLOSE_SEAL_JAW at 1.
+    So the lips meet, whatever the jaw does, at mouthClose = seal * jawOpen / CLOSE_SEAL_JAW."""
+    return np.clip(seal, 0, 1) * np.clip(jaw_open, 0, None) / CLOSE_SEAL_JAW
 
 
 def degrade_silver(face: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -22,9 +22,10 @@ LABIODENTALS = frozenset({"f", "v"})
 NEUTRAL_PHONE = "ax"  # stands in for phones the table does not know
 
 # channels a lip-constrained phone forces in its hold window, so closure is reached whatever the
-# neighbours and the style say
+# neighbours and the style say. Not the jaw for /p b m/: the seal is made relative to the jaw
+# (performance.seal_to_mouth_close), so the jaw may move smoothly through the closure.
 BILABIAL_KEYS = (
-    "jawOpen", "mouthClose", "mouthPressLeft", "mouthPressRight", "mouthFunnel",
+    "mouthClose", "mouthPressLeft", "mouthPressRight", "mouthFunnel",
     "mouthLowerDownLeft", "mouthLowerDownRight", "mouthUpperUpLeft", "mouthUpperUpRight",
     "mouthRollLower", "mouthRollUpper",
 )

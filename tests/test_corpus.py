@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from voice2face.core import augment as ag, corpus, espeak, performance as pf, phonemes as ph
+from voice2face.core import augment as ag, corpus, espeak, metrics, performance as pf, phonemes as ph
 from voice2face.core.channels import FACE_CHANNELS, TONGUE_CHANNELS
 
 JAW = FACE_CHANNELS.index("jawOpen")
@@ -30,7 +30,9 @@ def _near(n: int, start: float, end: float) -> list[int]:
 
 
 def _sealed(face: np.ndarray, start: float, end: float) -> bool:
-    return any(face[i, CLOSE] >= 0.9 and face[i, JAW] <= 0.2 for i in _near(len(face), start, end))
+    """The template head's lips touch (the closure metric's test) in a frame of the segment."""
+    gap = metrics.lip_gap(face[_near(len(face), start, end)])
+    return bool((gap < metrics.CLOSED_GAP_M).any())
 
 
 @pytest.mark.parametrize("style", STYLES)
@@ -107,7 +109,8 @@ def test_degrade_silver_lags_and_undershoots():
     face, _ = pf.perform(SEGS, N)
     silver = pf.degrade_silver(face, np.random.default_rng(1))
     assert silver.shape == face.shape and silver.max() <= 1 and silver.min() >= 0
-    assert silver[:, CLOSE].max() < 0.9
+    bilabial = [i for s, e, p in SEGS if p in ph.BILABIALS for i in _near(N, s, e)]
+    assert metrics.lip_gap(silver[bilabial]).min() > metrics.lip_gap(face[bilabial]).min()  # closures undershoot
     assert np.argmax(silver[:, JAW]) > np.argmax(face[:, JAW])
 
 
