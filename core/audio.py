@@ -68,7 +68,8 @@ def validate(
     if not np.all(np.isfinite(samples)):
         raise AudioError(f"'{source}' contains NaN or infinite samples; the file is damaged. Re-export it.")
     _check_duration(samples.shape[0] / rate, source, max_seconds)
-    peak = float(np.max(np.abs(samples - samples.mean())))
+    mean = samples.mean()
+    peak = float(max(samples.max() - mean, mean - samples.min()))  # max |x - mean| without a copy of x
     if peak < SILENCE_PEAK:
         raise AudioError(
             f"'{source}' contains only silence (peak {_dbfs(peak)} dBFS). "
@@ -145,7 +146,7 @@ def _normalize(samples: np.ndarray, rate: int, source: str, max_seconds: float) 
     """Mono (mean of channels), validated, 16 kHz, DC removed, clipped."""
     mono = samples.astype(np.float32, copy=False)
     if mono.ndim == 2:
-        mono = mono.mean(axis=1)
+        mono = mono[:, 0] if mono.shape[1] == 1 else mono.mean(axis=1)  # a mono file: no copy
     elif mono.ndim != 1:
         raise AudioError(f"'{source}' has shape {samples.shape}; expected (samples,) or (samples, channels).")
     validate(mono, source, rate, max_seconds)
@@ -154,4 +155,4 @@ def _normalize(samples: np.ndarray, rate: int, source: str, max_seconds: float) 
 
         mono = librosa.resample(mono, orig_sr=rate, target_sr=SAMPLE_RATE, res_type="soxr_hq")
     mono = mono - mono.mean()
-    return np.clip(mono, -1.0, 1.0).astype(np.float32, copy=False)
+    return np.clip(mono, -1.0, 1.0, out=mono).astype(np.float32, copy=False)  # in place: hour-long lines

@@ -55,22 +55,27 @@ def _window_energy() -> float:
     return float(np.sum(librosa.filters.get_window("hann", WIN, fftbins=True) ** 2))
 
 
-def _power_spectrum(samples: np.ndarray) -> np.ndarray:
-    """(N_FFT//2+1, n_bins) power, scaled so white noise of variance v reads about v per FFT bin.
+BIN_CHUNK = 8192  # bins (65 s) analysed at once: bounds the STFT's memory on hour-long audio, same result
 
-    center=True with zero padding: bin i is centred at sample i*HOP, and bins near the ends see
-    silence beyond the signal, exactly as if the signal had been zero-padded.
+
+def _power_spectrum(samples: np.ndarray, first_centre: int, n_bins: int) -> np.ndarray:
+    """(N_FFT//2+1, n_bins) power of the bins centred at samples first_centre + i*HOP.
+
+    Samples outside the signal are zeros (the signal is never copied into a padded buffer).
+    Scaled so white noise of variance v reads about v per FFT bin. For first_centre = 0 and
+    n_bins = 1 + len//HOP this is librosa's center=True STFT with constant padding.
     """
-    spec = librosa.stft(
-        np.asarray(samples, dtype=np.float32),
-        n_fft=N_FFT, hop_length=HOP, win_length=WIN, window="hann", center=True, pad_mode="constant",
-    )
+    lo = first_centre - N_FFT // 2
+    hi = lo + (n_bins - 1) * HOP + N_FFT
+    a, b = max(lo, 0), min(hi, len(samples))
+    seg = np.zeros(hi - lo, np.float32)
+    if b > a:
+        seg[a - lo:b - lo] = samples[a:b]
+    spec = librosa.stft(seg, n_fft=N_FFT, hop_length=HOP, win_length=WIN, window="hann", center=False)
     return (np.abs(spec) ** 2).astype(np.float64) / _window_energy()
 
 
-def bin_features(samples: np.ndarray) -> np.ndarray:
-    """(1 + len(samples)//HOP, 39) float32: 13 MFCCs then 26 SSCs (kHz) per bin, one STFT for both."""
-    power = _power_spectrum(samples)
+def _features_of_power(power: np.ndarray) -> np.ndarray:
     bands, freqs, centres = _filterbank()
     band_power = bands @ power
     log_mel = 10.0 * np.log10(np.maximum(band_power, POWER_FLOOR))
@@ -79,6 +84,25 @@ def bin_features(samples: np.ndarray) -> np.ndarray:
     weighted = bands @ (freqs[:, None] * power) + POWER_FLOOR * centres[:, None]
     ssc_khz = weighted / (band_power + POWER_FLOOR) / 1000.0
     return np.concatenate([mfcc, ssc_khz], axis=0).T.astype(np.float32)
+
+
+def _bin_features_at(samples: np.ndarray, first_centre: int, n_bins: int, chunk: int | None = None) -> np.ndarray:
+    """Features of n_bins bins centred at first_centre + i*HOP, analysed `chunk` bins at a time.
+
+    Every bin only sees its own 25 ms of signal, so chunking gives the same values.
+    """
+    samples = np.asarray(samples, dtype=np.float32)
+    chunk = chunk or BIN_CHUNK
+    out = np.empty((n_bins, N_FEATURES), np.float32)
+    for lo in range(0, n_bins, chunk):
+        m = min(chunk, n_bins - lo)
+        out[lo:lo + m] = _features_of_power(_power_spectrum(samples, first_centre + lo * HOP, m))
+    return out
+
+
+def bin_features(samples: np.ndarray, chunk: int | None = None) -> np.ndarray:
+    """(1 + len(samples)//HOP, 39) float32: 13 MFCCs then 26 SSCs (kHz) per bin, one STFT for both."""
+    return _bin_features_at(samples, 0, 1 + len(samples) // HOP, chunk)
 
 
 def frame_count(n_samples: int) -> int:
@@ -102,7 +126,7 @@ def padding_offset() -> int:
     return _HALF - int(_centre_bins(np.array([1 - CONTEXT]))[0])
 
 
-def padded_bin_features(samples: np.ndarray) -> tuple[np.ndarray, int]:
+def padded_bin_features(samples: np.ndarray, chunk: int | None = None) -> tuple[np.ndarray, int]:
     """Bin features of the audio with silence around it, and the index of the audio's bin 0.
 
     Exactly the bins that `window_indices(frame_count(len(samples)), offset)` reaches are
@@ -112,10 +136,7 @@ def padded_bin_features(samples: np.ndarray) -> tuple[np.ndarray, int]:
     offset = padding_offset()
     last_centre = int(bin_index_of_frames(frame_count(len(samples)))[-1])
     n_bins = offset + last_centre + _HALF
-    left = offset * HOP
-    right = max(0, (n_bins - 1) * HOP - left - len(samples))  # center=True gives 1 + len//HOP bins
-    padded = np.concatenate([np.zeros(left, np.float32), samples, np.zeros(right, np.float32)])
-    return bin_features(padded)[:n_bins], offset
+    return _bin_features_at(samples, -offset * HOP, n_bins, chunk), offset
 
 
 def window_indices(n_frames: int, offset: int) -> np.ndarray:
@@ -134,13 +155,18 @@ def speech_bins(feats: np.ndarray) -> np.ndarray:
     return mean_db >= mean_db.max() - SPEECH_RANGE_DB
 
 
-def normalize_utterance(feats: np.ndarray) -> np.ndarray:
+def normalize_utterance(feats: np.ndarray, inplace: bool = False) -> np.ndarray:
     """Subtract the utterance's own mean over its speech bins (from raw, not yet standardized, features).
 
     This removes a recording's channel colouring and overall level; silence bins are left out
-    of the mean so that long pauses do not shift it.
+    of the mean so that long pauses do not shift it. `inplace` (float32 input) saves a copy on
+    hour-long audio; the values are the same.
     """
-    return (feats - feats[speech_bins(feats)].mean(axis=0)).astype(np.float32)
+    mean = feats[speech_bins(feats)].mean(axis=0)
+    if inplace and feats.dtype == np.float32:
+        feats -= mean
+        return feats
+    return (feats - mean).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -164,8 +190,12 @@ class FeatureStats:
         std = np.sqrt(np.maximum(squares / count - mean ** 2, 0.0))
         return cls((mean + shift).astype(np.float32), np.maximum(std, MIN_STD).astype(np.float32))
 
-    def apply(self, feats: np.ndarray) -> np.ndarray:
+    def apply(self, feats: np.ndarray, inplace: bool = False) -> np.ndarray:
         """Standardize (n, 39) features to zero mean and unit variance per feature."""
+        if inplace and feats.dtype == np.float32:
+            feats -= self.mean
+            feats /= self.std
+            return feats
         return ((feats - self.mean) / self.std).astype(np.float32)
 
     def to_dict(self) -> dict[str, list[float]]:

@@ -1,10 +1,12 @@
 """Speech -> rig curves with a trained model: the one inference path the add-on, batch and eval use."""
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from . import features
 from .models import CVAE, GOLD, FaceMesh2Rig
@@ -48,7 +50,7 @@ def speech_inputs(samples: np.ndarray, stats: features.FeatureStats) -> tuple[to
     windows is the window of frame r - (CONTEXT - 1).
     """
     feats, offset = features.padded_bin_features(samples)
-    feats = stats.apply(features.normalize_utterance(feats))
+    feats = stats.apply(features.normalize_utterance(feats, inplace=True), inplace=True)  # feats is ours
     n_frames = features.frame_count(len(samples))
     windows = features.window_indices(n_frames, offset)
     return torch.from_numpy(np.ascontiguousarray(feats, np.float32)), torch.from_numpy(windows).long()
@@ -87,13 +89,165 @@ def generate(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None =
     """16 kHz mono speech -> face and tongue rig curves at 30 fps.
 
     z is the face style latent (a preset's vector); None means the bundled "neutral" preset.
-    The tongue decoder always uses z = 0 (paper 3.1.2).
+    The tongue decoder always uses z = 0 (paper 3.1.2). Runs the folded fast path
+    (`rig_curves`); `generate_unfolded` is the same computation through the meshes.
     """
-    if z is None:
-        z = model.presets.get("neutral", np.zeros(model.face.cfg.z_dim, np.float32))
+    return rig_curves(model, samples, z)
+
+
+@torch.no_grad()
+def generate_unfolded(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None = None) -> RigCurves:
+    """The reference path: decoders -> full face/tongue meshes -> Mesh2Rigs (what `rig_curves` folds)."""
     feats, windows = speech_inputs(samples, model.stats)
-    face_z = torch.as_tensor(np.asarray(z, np.float32))
+    face_z = torch.as_tensor(_face_z(model, z))
     face = model.face_m2r(decode_offsets(model.face, feats, windows, face_z)).clamp(0, 1)
     tongue_off = decode_offsets(model.tongue, feats, windows, torch.zeros(model.tongue.cfg.z_dim))
     tongue = model.tongue_m2r(tongue_off.numpy() * model.tongue_scale)
     return RigCurves(face.numpy().astype(np.float32), np.clip(tongue, 0, 1))
+
+
+def _face_z(model: Voice2FaceModel, z: np.ndarray | None) -> np.ndarray:
+    if z is None:
+        z = model.presets.get("neutral", np.zeros(model.face.cfg.z_dim, np.float32))
+    return np.asarray(z, np.float32)
+
+
+@dataclass
+class FoldedHeads:
+    """The decoders' output layers folded into the Mesh2Rigs' first (linear) steps.
+
+    Face: Mesh2Rig's first layer W1 (x) + b1 applied to the decoder's output Wd h + bd is
+    (W1 Wd) h + (W1 bd + b1): a 256x256 matrix instead of two 4281-wide layers. Tongue: its
+    Mesh2Rig starts with a PCA projection ((s (Wd h + bd)) - mean) C^T, which folds the same
+    way into a 256 x k matrix. Products are formed in float64.
+    """
+
+    key: tuple
+    face_w: torch.Tensor   # (m2r hidden, fc_hidden)
+    face_b: torch.Tensor
+    tongue_w: np.ndarray   # (fc_hidden, k) float64
+    tongue_b: np.ndarray   # (k,)
+
+
+_FOLD_ATTR = "_voice2face_folded"
+
+
+def _param_key(*tensors: torch.Tensor) -> tuple:
+    return tuple((t.data_ptr(), t._version) for t in tensors)
+
+
+def folded_heads(model: Voice2FaceModel) -> FoldedHeads:
+    """Folded output layers of `model`, cached on it until any of the weights involved change."""
+    dec, first, tdec, tm2r = model.face.dec_out, model.face_m2r.first, model.tongue.dec_out, model.tongue_m2r
+    key = _param_key(dec.weight, dec.bias, first.weight, first.bias, tdec.weight, tdec.bias) + (
+        id(tm2r), id(tm2r.mean), id(tm2r.components), float(model.tongue_scale))
+    cached = getattr(model.face_m2r, _FOLD_ATTR, None)
+    if cached is not None and cached.key == key:
+        return cached
+    with torch.no_grad():
+        w1, b1 = first.weight.double(), first.bias.double()
+        face_w = (w1 @ dec.weight.double()).float().contiguous()
+        face_b = (w1 @ dec.bias.double() + b1).float()
+    comp = np.asarray(tm2r.components, np.float64)                      # (k, D)
+    s = float(np.float32(model.tongue_scale))
+    tw = tdec.weight.detach().double().numpy()                          # (D, fc_hidden)
+    tb = tdec.bias.detach().double().numpy()
+    tongue_w = (tw.T * s) @ comp.T                                      # (fc_hidden, k)
+    tongue_b = (tb * s - np.asarray(tm2r.mean, np.float64)) @ comp.T
+    folded = FoldedHeads(key, face_w, face_b, tongue_w, tongue_b)
+    object.__setattr__(model.face_m2r, _FOLD_ATTR, folded)
+    return folded
+
+
+def _tongue_from_projection(m2r: TongueMesh2Rig, proj: np.ndarray) -> np.ndarray:
+    """Tongue Mesh2Rig after its projection (the polynomial and the clip), as TongueMesh2Rig.__call__."""
+    from .tongue_mesh2rig import DEGREE, _poly_features
+    return np.clip(_poly_features(proj, DEGREE) @ m2r.coef, m2r.lo, m2r.hi).astype(np.float32)
+
+
+def _conditioned_layers(ts, cond: torch.Tensor, length: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """The decoder time stack with its constant condition folded into per-position biases.
+
+    Each layer convolves [x; cond replicated along time]; with one (z, q) per clip the cond
+    channels' contribution is a fixed (C_out, L_out) map (it differs at the edges, where the
+    convolution pads with zeros), so the layer becomes conv(x, W_x) + bias map: 64 instead of
+    82 input channels and no concatenation.
+    """
+    cd = ts.cond_dim
+    layers = []
+    for conv in ts.convs:
+        w_c = conv.weight[:, conv.weight.shape[1] - cd:]
+        bias = F.conv1d(cond.reshape(1, cd, 1).expand(1, cd, length), w_c, conv.bias, stride=2, padding=1)
+        layers.append((conv.weight[:, :conv.weight.shape[1] - cd].contiguous(), bias))
+        length = bias.shape[2]
+    return layers
+
+
+def _time_stack(layers: list[tuple[torch.Tensor, torch.Tensor]], windows: torch.Tensor) -> torch.Tensor:
+    """TimeStack.forward with `_conditioned_layers`: (B, bins, C) -> (B, time_channels)."""
+    x = windows.transpose(1, 2)
+    for w, bias in layers:
+        x = F.leaky_relu(F.conv1d(x, w, None, stride=2, padding=1) + bias, 0.2)
+    return x[:, :, 0]
+
+
+def _bin_range(windows: torch.Tensor) -> tuple[int, int]:
+    return int(windows[0, 0]), int(windows[-1, -1]) + 1
+
+
+class _Clock:
+    """Accumulates CPU seconds per stage into a dict (or does nothing without one)."""
+
+    def __init__(self, timings: dict | None):
+        self.timings = timings
+        self.t = time.process_time() if timings is not None else 0.0
+
+    def lap(self, stage: str) -> None:
+        if self.timings is not None:
+            now = time.process_time()
+            self.timings[stage] = self.timings.get(stage, 0.0) + now - self.t
+            self.t = now
+
+
+@torch.no_grad()
+def rig_curves(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None = None,
+               timings: dict | None = None, frame_chunk: int | None = None) -> RigCurves:
+    """The fast inference path: speech -> rig curves without ever forming a mesh.
+
+    Batched over the whole clip, `frame_chunk` (FRAME_CHUNK) frames at a time: per chunk the
+    frequency stacks run once per 8 ms bin the chunk's windows reach, the time stacks once per
+    window, the LSTMs over 3 window codes per frame, and the folded output layers (see
+    `FoldedHeads`). Memory is bounded by the chunk, not the clip, and chunking does not change
+    the result. `timings` (a dict), if given, accumulates CPU seconds for "features",
+    "network" and "mesh2rig".
+    """
+    clock = _Clock(timings)
+    chunk = frame_chunk or FRAME_CHUNK
+    feats, windows = speech_inputs(samples, model.stats)
+    fold = folded_heads(model)
+    face_cond = model.face.condition(torch.as_tensor(_face_z(model, z)).reshape(1, -1), torch.tensor([GOLD]))
+    tongue_cond = model.tongue.condition(torch.zeros(1, model.tongue.cfg.z_dim), torch.tensor([GOLD]))
+    face_layers = _conditioned_layers(model.face.dec_time, face_cond, model.face.cfg.window_bins)
+    tongue_layers = _conditioned_layers(model.tongue.dec_time, tongue_cond, model.tongue.cfg.window_bins)
+    k = model.face.cfg.context
+    n_frames = windows.shape[0] - (k - 1)
+    face = np.empty((n_frames, model.face_m2r.n_channels), np.float32)
+    tongue = np.empty((n_frames, model.tongue_m2r.coef.shape[1]), np.float32)
+    clock.lap("features")
+    for lo in range(0, n_frames, chunk):
+        hi = min(n_frames, lo + chunk)
+        win = windows[lo:hi + k - 1]
+        b0, b1 = _bin_range(win)
+        local = win - b0
+        part = feats[b0:b1]
+        hidden = []
+        for cvae, layers in ((model.face, face_layers), (model.tongue, tongue_layers)):
+            codes = _time_stack(layers, cvae.freq(part)[local])
+            hidden.append(cvae.dec_hidden_features(codes.unfold(0, k, 1).transpose(1, 2)))
+        clock.lap("network")
+        h_face = torch.addmm(fold.face_b, hidden[0], fold.face_w.T)
+        face[lo:hi] = model.face_m2r.rest(h_face).clamp(0, 1).numpy()
+        proj = hidden[1].double().numpy() @ fold.tongue_w + fold.tongue_b
+        tongue[lo:hi] = np.clip(_tongue_from_projection(model.tongue_m2r, proj), 0, 1)
+        clock.lap("mesh2rig")
+    return RigCurves(face, tongue)

@@ -7,6 +7,7 @@ to the range seen in training because, as the paper found, unclipped cubics reac
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from itertools import combinations_with_replacement
 
 import numpy as np
@@ -14,15 +15,28 @@ import numpy as np
 N_COMPONENTS = 8
 DEGREE = 3
 RIDGE = 1e-4
+RANK_TOL = 1e-3  # singular values below this share of the largest are noise
 
 
 def _monomials(n_vars: int, degree: int) -> list[tuple[int, ...]]:
     return [c for d in range(degree + 1) for c in combinations_with_replacement(range(n_vars), d)]
 
 
+@lru_cache(maxsize=8)
+def _monomial_index(n_vars: int, degree: int) -> tuple[np.ndarray, ...]:
+    """Per factor position, the variable of each monomial; n_vars (a column of ones) pads lower degrees."""
+    padded = np.array([m + (n_vars,) * (degree - len(m)) for m in _monomials(n_vars, degree)], np.int64)
+    return tuple(padded[:, i] for i in range(degree))
+
+
 def _poly_features(x: np.ndarray, degree: int) -> np.ndarray:
-    cols = [np.prod(x[:, list(m)], axis=1) if m else np.ones(len(x)) for m in _monomials(x.shape[1], degree)]
-    return np.stack(cols, axis=1)
+    """(N, n_terms): every monomial of degree <= `degree` of the columns of x, in `_monomials` order."""
+    xp = np.concatenate([x, np.ones((len(x), 1), x.dtype)], axis=1)
+    idx = _monomial_index(x.shape[1], degree)
+    out = xp[:, idx[0]]
+    for i in idx[1:]:
+        out = out * xp[:, i]
+    return out
 
 
 @dataclass
@@ -39,12 +53,15 @@ class TongueMesh2Rig:
         offsets = offsets.astype(np.float64)
         mean = offsets.mean(0)
         _, s, vt = np.linalg.svd(offsets - mean, full_matrices=False)
-        k = min(n_components, len(s))
+        # only directions the data really spans: scaling a near-zero one to unit variance would
+        # turn any noise along it (a cVAE's output always has some) into an extreme pose
+        k = min(n_components, int((s > RANK_TOL * s[0]).sum()))
         components = vt[:k] / (s[:k, None] / np.sqrt(len(offsets)) + 1e-12)
         feats = _poly_features((offsets - mean) @ components.T, DEGREE)
         gram = feats.T @ feats + RIDGE * len(feats) * np.eye(feats.shape[1])
         coef = np.linalg.solve(gram, feats.T @ rig.astype(np.float64))
-        return cls(mean, components, coef, rig.min(0), rig.max(0))
+        # rounded to float32 now, as a bundle stores them, so a saved model computes what this one does
+        return cls(*(np.float64(np.float32(a)) for a in (mean, components, coef, rig.min(0), rig.max(0))))
 
     def __call__(self, offsets: np.ndarray) -> np.ndarray:
         proj = (offsets.astype(np.float64) - self.mean) @ self.components.T

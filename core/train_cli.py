@@ -23,7 +23,7 @@ from .inference import Voice2FaceModel
 from .latent import Clip, optimize_latent
 from .models import CVAE, CVAEConfig, FaceMesh2Rig
 from .tongue_mesh2rig import TongueMesh2Rig
-from .training import (CVAETrainConfig, Mesh2RigTrainConfig, NormalLoss, fan_triangles, train_cvae,
+from .training import (CVAETrainConfig, LipContactLoss, Mesh2RigTrainConfig, NormalLoss, fan_triangles, train_cvae,
                        train_face_mesh2rig)
 
 PRESET_CLIP_FRAMES = 20  # paper 3.1.2: short validation clips of ca. 20 frames
@@ -68,8 +68,11 @@ def train_all(data: Corpus, work: Path, face_cfg: CVAETrainConfig, tongue_cfg: C
     face = CVAE(CVAEConfig(out_dim=d_face))
     tongue = CVAE(CVAEConfig(out_dim=d_tongue, z_dim=4))
     summary: dict = {}
+    head = template_head.template_head()
+    lips = LipContactLoss(template_head.active_vertices(), head.vertex_groups["lip_upper_center"],
+                          head.vertex_groups["lip_lower_center"])
     hist = train_cvae(face, data.train, "face", face_cfg, work / "face_cvae.pt", face_normal_loss(data.face_scale),
-                      log, "face cVAE")
+                      log, "face cVAE", lips)
     summary["face_cvae_loss_last100"] = float(np.mean(hist[-100:])) if hist else None
     hist = train_cvae(tongue, data.train, "tongue", tongue_cfg, work / "tongue_cvae.pt", None, log, "tongue cVAE")
     summary["tongue_cvae_loss_last100"] = float(np.mean(hist[-100:])) if hist else None

@@ -1,13 +1,13 @@
 """bpy operators: thin execute() methods that call core and write to Blender."""
 import bpy
 
-from . import dependencies, generate, settings, template_head
+from . import dependencies, generate, settings, style, template_head
 
 CLASSES = (
     generate.VOICE2FACE_OT_generate_lipsync,
     template_head.VOICE2FACE_OT_add_template_head,
     dependencies.VOICE2FACE_OT_install_dependencies,
-)
+) + style.CLASSES
 
 
 def register() -> None:

@@ -13,8 +13,9 @@ import numpy as np
 
 from ..core import channels
 from ..core.inference import generate
+from ..core.latent import apply_intensity
 from ..weights_io.bundle import BUNDLED, cached_bundle
-from ..weights_io.presets import preset_latent
+from ..weights_io.presets import choose_style
 from . import keying, sound, targets
 
 
@@ -26,10 +27,11 @@ class LipSyncResult:
     missing: list[str]
     kept: list[str]
     seconds: float
+    style: str = ""
 
     def summary(self) -> str:
         msg = (f"Keyed {self.n_frames} frames x {self.n_channels} channels into '{self.action.name}' "
-               f"in {self.seconds:.2f} s")
+               f"in {self.seconds:.2f} s" + (f", style {self.style}" if self.style else ""))
         if self.missing:
             msg += f"; the character lacks {len(self.missing)} channels ({', '.join(self.missing[:4])}…)"
         if self.kept:
@@ -65,14 +67,22 @@ def generate_for_strip(context, strip_name: str = "") -> LipSyncResult:
                           f"keys (e.g. {', '.join(channels.FACE_CHANNELS[:3])}) or a 'jaw' bone")
     samples = sound.strip_samples(strip)
     model = cached_bundle(settings.bundle_dir or BUNDLED)
-    z = preset_latent(settings.bundle_dir, settings.style_preset)
-    curves = generate(model, samples, z)
+    style = scene_style(settings, model)
+    curves = generate(model, samples, style.z)
     frames, times = sound.strip_frames(strip, scene)
-    values = model_frames_at(np.concatenate([curves.face, curves.tongue], 1), times)
+    out = np.concatenate([style.face_output(curves.face), curves.tongue], 1)
+    values = model_frames_at(apply_intensity(out, style.intensity), times)
     by_name = dict(zip(channels.FACE_CHANNELS + channels.TONGUE_CHANNELS, values.T))
     targets.use_euler_jaw(chans)
     action, kept = keying.key_line(strip.name, chans, frames, by_name)
-    return LipSyncResult(action, len(frames), len(chans), missing, kept, time.perf_counter() - t0)
+    return LipSyncResult(action, len(frames), len(chans), missing, kept, time.perf_counter() - t0, style.label)
+
+
+def scene_style(settings, model):
+    """The scene's style choice (preset, blend, intensity) as a z and an intensity; PresetError if unusable."""
+    from .style_refs import scene_preset_map
+    return choose_style(model, settings.style_name, scene_preset_map(settings), settings.style_blend_name,
+                        settings.style_blend, settings.intensity)
 
 
 def model_frames_at(curves: np.ndarray, times: np.ndarray) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""3D View > Sidebar > Voice2Face: model, style, targets, strip, Generate."""
+"""3D View > Sidebar > Voice2Face: model, targets, strip, Generate; Style and Style References sub-panels."""
 from __future__ import annotations
 
 import bpy
@@ -35,3 +35,105 @@ class VOICE2FACE_PT_main(bpy.types.Panel):
         else:
             layout.label(text="Make a sound strip active in the Sequencer", icon="INFO")
         layout.operator("voice2face.generate_lipsync", icon="PLAY_SOUND")
+
+
+class VOICE2FACE_UL_style_presets(bpy.types.UIList):
+    """The scene's own style presets (double-click to rename)."""
+
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index):
+        settings = context.scene.voice2face
+        row = layout.row(align=True)
+        current = settings.style_name == item.name
+        row.prop(item, "name", text="", emboss=False, icon="CHECKMARK" if current else "SCENE_DATA")
+        op = row.operator("voice2face.apply_style_preset", text="", icon="PLAY", emboss=False)
+        op.name = item.name
+
+
+class VOICE2FACE_PT_style(bpy.types.Panel):
+    bl_idname = "VOICE2FACE_PT_style"
+    bl_label = "Style"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Voice2Face"
+    bl_parent_id = "VOICE2FACE_PT_main"
+
+    def draw(self, context):
+        from ..weights_io.presets import available_presets
+        layout = self.layout
+        s = context.scene.voice2face
+        col = layout.column(align=True)
+        col.prop(s, "style_preset")
+        col.prop(s, "style_blend_with")
+        col.prop(s, "style_blend", slider=True)
+        col.prop(s, "intensity", slider=True)
+        layout.label(text="Bundled presets:")
+        flow = layout.grid_flow(columns=2, align=True)
+        for name in available_presets(s.bundle_dir):
+            op = flow.operator("voice2face.apply_style_preset", text=name,
+                               icon="CHECKMARK" if s.style_name == name else "PACKAGE", depress=s.style_name == name)
+            op.name = name
+        layout.label(text="Scene presets (saved in the .blend):")
+        row = layout.row()
+        row.template_list("VOICE2FACE_UL_style_presets", "", s, "scene_presets", s, "active_preset", rows=3)
+        col = row.column(align=True)
+        col.operator("voice2face.import_style_preset", text="", icon="IMPORT")
+        col.operator("voice2face.export_style_preset", text="", icon="EXPORT")
+        col.operator("voice2face.remove_style_preset", text="", icon="X")
+        if 0 <= s.active_preset < len(s.scene_presets) and s.scene_presets[s.active_preset].info:
+            layout.label(text=s.scene_presets[s.active_preset].info, icon="INFO")
+
+
+class VOICE2FACE_UL_references(bpy.types.UIList):
+    """Reference clips for Optimize Style: a checkbox, the Action, its audio, the range."""
+
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index):
+        row = layout.row(align=True)
+        row.prop(item, "use", text="")
+        row.label(text=item.action.name if item.action else "(no Action)", icon="ACTION")
+        audio = item.strip if item.audio_source == "STRIP" else bpy.path.basename(item.filepath)
+        row.label(text=audio or "(no audio)", icon="SOUND")
+        row.label(text=f"{item.frame_start}-{item.frame_end}")
+
+
+class VOICE2FACE_PT_references(bpy.types.Panel):
+    bl_idname = "VOICE2FACE_PT_references"
+    bl_label = "Style References"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Voice2Face"
+    bl_parent_id = "VOICE2FACE_PT_main"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        layout = self.layout
+        s = context.scene.voice2face
+        row = layout.row()
+        row.template_list("VOICE2FACE_UL_references", "", s, "references", s, "active_reference", rows=3)
+        col = row.column(align=True)
+        col.operator("voice2face.add_reference", text="", icon="ADD")
+        col.operator("voice2face.remove_reference", text="", icon="REMOVE")
+        if 0 <= s.active_reference < len(s.references):
+            ref = s.references[s.active_reference]
+            box = layout.box().column(align=True)
+            box.prop(ref, "action")
+            box.prop(ref, "audio_source", expand=True)
+            if ref.audio_source == "STRIP":
+                se = context.scene.sequence_editor
+                if se is not None:
+                    box.prop_search(ref, "strip", se, "strips_all", icon="SOUND")
+                else:
+                    box.prop(ref, "strip")
+            else:
+                box.prop(ref, "filepath")
+                box.prop(ref, "audio_frame")
+            r = box.row(align=True)
+            r.prop(ref, "frame_start")
+            r.prop(ref, "frame_end")
+        col = layout.column(align=True)
+        col.prop(s, "new_preset_name")
+        col.prop(s, "optimize_steps")
+        col.prop(s, "style_rig_correction")
+        if s.optimize_progress >= 0.0:
+            layout.progress(factor=s.optimize_progress, text=f"Optimizing… {100 * s.optimize_progress:.0f}% (Esc cancels)")
+        else:
+            layout.operator("voice2face.optimize_style", icon="SHADERFX")

@@ -1,10 +1,12 @@
 """Demo: the template head speaks the bundled sample line.
 
-    ./dev demo [--out out/demo] [--fps 24]
+    ./dev demo [--out out/demo] [--fps 24] [--presets neutral,smiling]
     blender --background --python scripts/demo.py -- [--out out/demo] [--fps 24]
 
 Builds a scene with the template head, adds samples/sample_line.wav as a sound strip, runs
-Generate Lip Sync, saves a .blend, and writes a contact sheet and a curve plot.
+Generate Lip Sync, saves a .blend, and writes a contact sheet and a curve plot. With
+--presets A,B it also renders the same line in two style presets side by side
+(contact_sheet_presets.png: each picked frame in A, then in B).
 """
 from __future__ import annotations
 
@@ -34,7 +36,11 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "demo")
     ap.add_argument("--fps", type=int, default=24, help="scene frame rate (the model runs at 30 and is retimed)")
+    ap.add_argument("--presets", default="", help="two style presets to render side by side, e.g. neutral,smiling")
     args = ap.parse_args(argv)
+    compare = [p for p in args.presets.split(",") if p]
+    if compare and len(compare) != 2:
+        ap.error("--presets takes two preset names, e.g. --presets neutral,smiling")
     os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="v2f-demo-blender-"))
     import bpy
     import_addon()
@@ -73,8 +79,43 @@ def main(argv: list[str]) -> int:
     sheet = preview.contact_sheet(images, [f"f{f} /{p}/" for f, p in picks],
                                   f'"{text}" ({args.fps} fps; /p b m/ in red)', args.out / "contact_sheet.png")
     print(f"contact sheet: {sheet}")
+    if compare:
+        print(f"presets side by side: {side_by_side(scene, head, strip, compare, picks, text, args, keying, targets)}")
     missing = [c for c in channels.FACE_CHANNELS if c not in curves]
     return 1 if missing else 0
+
+
+def side_by_side(scene, head, strip, names, picks, text, args, keying, targets) -> Path:
+    """The same line generated in two style presets; each picked frame rendered in both, next to each other."""
+    import bpy
+    import numpy as np
+    import preview
+    from voice2face.operators.settings import preset_names
+    settings = scene.voice2face
+    unknown = [n for n in names if n not in preset_names(settings)]
+    if unknown:
+        raise SystemExit(f"unknown preset(s) {', '.join(unknown)}; the model has: {', '.join(preset_names(settings))}")
+    picks = picks[::2]  # two renders per frame: keep the sheet (and the render time) the size of the default one
+    renders, stats = [], []
+    frames = list(range(strip.frame_final_start, strip.frame_final_end))
+    character = targets.character_from(settings, bpy.context)
+    for name in names:
+        settings.style_name = name
+        with bpy.context.temp_override(object=head, active_object=head, selected_objects=[head]):
+            bpy.ops.voice2face.generate_lipsync(strip=strip.name)
+        curves = read_channels(keying, targets, character, frames)
+        smile = float(np.mean([curves[c].mean() for c in ("mouthSmileLeft", "mouthSmileRight") if c in curves]))
+        jaw = curves.get("jawOpen", np.zeros(1))
+        stats.append(f"{name}: smile {smile:.3f}, jaw p95 {np.percentile(jaw, 95):.3f}")
+        renders.append(preview.render_frames(scene, [f for f, _ in picks]))
+    images, labels = [], []
+    for i, (f, p) in enumerate(picks):
+        for name, imgs in zip(names, renders):
+            images.append(imgs[i])
+            labels.append(f"f{f} /{p}/ {name}")
+    print("  " + "; ".join(stats))
+    return preview.contact_sheet(images, labels, f'"{text}": {names[0]} | {names[1]} ({"; ".join(stats)})',
+                                 args.out / "contact_sheet_presets.png", cols=8)
 
 
 def read_channels(keying, targets, character, frames) -> dict:

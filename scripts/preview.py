@@ -21,15 +21,22 @@ PLOTTED = ("jawOpen", "mouthClose", "mouthPressLeft", "mouthFunnel", "mouthPucke
 
 
 def setup_camera(scene, head: bpy.types.Object) -> None:
-    """An orthographic camera facing the face (the head looks toward -Y), framing nose to chin."""
+    """An orthographic close-up facing the mouth (the head looks toward -Y): nose tip to chin."""
     corners = np.array([head.matrix_world @ v.co for v in head.data.vertices])
     lo, hi = corners.min(0), corners.max(0)
+    group = head.vertex_groups.get("lip_upper_center")
+    if group is not None:
+        lips = np.array([head.matrix_world @ v.co for v in head.data.vertices
+                         if any(g.group == group.index for g in v.groups)])
+        centre = lips.mean(0)
+    else:
+        centre = np.array([0.0, lo[1], lo[2] + 0.3 * (hi[2] - lo[2])])
     cam_data = bpy.data.cameras.new("V2F_PreviewCam")
     cam_data.type = "ORTHO"
-    cam_data.ortho_scale = 0.62 * (hi[2] - lo[2])
+    cam_data.ortho_scale = 0.45 * (hi[2] - lo[2])
     cam = bpy.data.objects.new("V2F_PreviewCam", cam_data)
     scene.collection.objects.link(cam)
-    cam.location = (0.0, lo[1] - 0.5, lo[2] + 0.38 * (hi[2] - lo[2]))
+    cam.location = (centre[0], lo[1] - 0.5, centre[2] + 0.02 * (hi[2] - lo[2]))
     cam.rotation_euler = (np.pi / 2, 0.0, 0.0)
     scene.camera = cam
     scene.render.engine = "BLENDER_WORKBENCH"

@@ -125,6 +125,8 @@ def test_tongue_mesh2rig_inverts_a_cubic_rig_and_clips():
     assert np.abs(m2r(offsets[:100]) - rig[:100]).max() < 0.02
     extreme = m2r(offsets[:10] * 5)
     assert (extreme >= m2r.lo - 1e-6).all() and (extreme <= m2r.hi + 1e-6).all()
+    noisy = offsets[:100] + rng.normal(0, 0.02 * offsets.std(), offsets[:100].shape)  # like a cVAE's output
+    assert np.abs(TongueMesh2Rig.fit(offsets, rig)(noisy) - rig[:100]).mean() < 0.05  # 8 requested, rank 3
     again = TongueMesh2Rig.from_arrays(m2r.to_arrays())
     assert np.allclose(again(offsets[:5]), m2r(offsets[:5]), atol=1e-4)
 

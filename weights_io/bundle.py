@@ -5,6 +5,7 @@ user can hand us: pickles (torch.save files) are refused outright, never unpickl
 """
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -34,10 +35,7 @@ def save_bundle(model: Voice2FaceModel, folder: str | Path, training: dict | Non
     """Write the model to `folder` (created); returns the folder."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    tensors = {f"{name}.{k}": v.detach().contiguous().float()
-               for name, module in (("face", model.face), ("tongue", model.tongue), ("face_m2r", model.face_m2r))
-               for k, v in module.state_dict().items()}
-    tensors.update({f"tongue_m2r.{k}": torch.from_numpy(v) for k, v in model.tongue_m2r.to_arrays().items()})
+    tensors = _tensors(model)
     manifest = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -51,6 +49,8 @@ def save_bundle(model: Voice2FaceModel, folder: str | Path, training: dict | Non
         "face_offset_scale": model.face_scale,
         "tongue_offset_scale": model.tongue_scale,
         "presets": {k: [float(x) for x in v] for k, v in model.presets.items()},
+        "preset_corrections": {k: {"gain": [float(x) for x in c.gain], "bias": [float(x) for x in c.bias]}
+                               for k, c in getattr(model, "preset_corrections", {}).items()},
         "training": training or {},
     }
     tmp = folder / (TENSORS + ".tmp")
@@ -58,6 +58,37 @@ def save_bundle(model: Voice2FaceModel, folder: str | Path, training: dict | Non
     tmp.replace(folder / TENSORS)
     (folder / MANIFEST).write_text(json.dumps(manifest, indent=1))
     return folder
+
+
+def _tensors(model: Voice2FaceModel) -> dict[str, torch.Tensor]:
+    tensors = {f"{name}.{k}": v.detach().contiguous().float()
+               for name, module in (("face", model.face), ("tongue", model.tongue), ("face_m2r", model.face_m2r))
+               for k, v in module.state_dict().items()}
+    tensors.update({f"tongue_m2r.{k}": torch.from_numpy(v) for k, v in model.tongue_m2r.to_arrays().items()})
+    return tensors
+
+
+def _hash_tensors(tensors: dict[str, torch.Tensor]) -> str:
+    h = hashlib.sha256()
+    for name in sorted(tensors):
+        t = tensors[name].detach().float().contiguous()
+        h.update(f"{name}|{tuple(t.shape)}|".encode())
+        h.update(t.numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def model_fingerprint(model: Voice2FaceModel) -> str:
+    """Short hex sha256 of the model's weights (every tensor of the bundle, names and values).
+
+    Style presets carry it: a z means nothing to another decoder. It is computed when a bundle
+    is loaded (and cached on the model object), so a re-saved bundle with the same weights keeps
+    its fingerprint while any retraining changes it.
+    """
+    fp = getattr(model, "weights_fingerprint", None)
+    if fp is None:
+        fp = _hash_tensors(_tensors(model))
+        model.weights_fingerprint = fp
+    return fp
 
 
 def load_bundle(folder: str | Path = BUNDLED) -> Voice2FaceModel:
@@ -86,9 +117,29 @@ def load_bundle(folder: str | Path = BUNDLED) -> Voice2FaceModel:
         if v.shape != (face.cfg.z_dim,):
             raise BundleError(f"{folder / MANIFEST}: preset '{k}' has {v.size} values, the model's latent has "
                               f"{face.cfg.z_dim}")
-    return Voice2FaceModel(face, tongue, face_m2r, tongue_m2r, stats, float(manifest["face_offset_scale"]),
-                           float(manifest["tongue_offset_scale"]), manifest["template_fingerprint"],
-                           presets).eval()
+    model = Voice2FaceModel(face, tongue, face_m2r, tongue_m2r, stats, float(manifest["face_offset_scale"]),
+                            float(manifest["tongue_offset_scale"]), manifest["template_fingerprint"],
+                            presets).eval()
+    model.weights_fingerprint = _hash_tensors(tensors)
+    model.preset_corrections = _read_corrections(folder / MANIFEST, manifest, presets)
+    return model
+
+
+def _read_corrections(path: Path, manifest: dict, presets: dict) -> dict:
+    """Optional per-preset rig corrections (core.latent.RigCorrection) of bundled presets."""
+    from ..core.latent import RigCorrection
+    out = {}
+    n = len(channels.FACE_CHANNELS)
+    for k, v in (manifest.get("preset_corrections") or {}).items():
+        try:
+            gain, bias = np.asarray(v["gain"], np.float32), np.asarray(v["bias"], np.float32)
+        except (TypeError, KeyError, ValueError) as e:
+            raise BundleError(f"{path}: preset_corrections['{k}'] is malformed ({e})") from e
+        if k not in presets or gain.shape != (n,) or bias.shape != (n,) or not np.all(np.isfinite(gain + bias)):
+            raise BundleError(f"{path}: preset_corrections['{k}'] needs a preset of that name and {n} finite "
+                              "gains and offsets")
+        out[k] = RigCorrection(gain, bias)
+    return out
 
 
 def _check_dims(path: Path, face: CVAE, tongue: CVAE, face_m2r: FaceMesh2Rig) -> None:

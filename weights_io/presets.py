@@ -1,9 +1,44 @@
-"""Style latent presets: the named z vectors a generation uses."""
+"""Style latent presets: the named z vectors a generation uses (bpy-free).
+
+Two kinds: *bundled* presets live in the model bundle's manifest ("presets"); *scene* presets are
+made by the user (Optimize Style), stored in the .blend, and carry the fingerprint of the model
+they were optimized for (`bundle.model_fingerprint`). A preset travels as a small JSON file:
+
+    {"format": "voice2face-preset", "version": 1, "name": "...", "z": [...], "model": "<fingerprint>",
+     "rig_gain": [...], "rig_bias": [...]}          (the last two optional: a RigCorrection per face channel)
+
+A z only means something to the decoder it was optimized with, so a preset for another model is
+refused, on import and on use, naming the file (or preset) and both fingerprints.
+"""
 from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping
 
 import numpy as np
 
-from .bundle import BUNDLED, cached_bundle
+from ..core.channels import FACE_CHANNELS
+from ..core.latent import MAX_INTENSITY, RigCorrection, blend_corrections, style_latent
+from .bundle import BUNDLED, cached_bundle, model_fingerprint
+
+FORMAT = "voice2face-preset"
+VERSION = 1
+
+
+class PresetError(LookupError):
+    """A style preset that cannot be used; the message says which one and why."""
+
+
+@dataclass
+class Preset:
+    name: str
+    z: np.ndarray
+    model: str                  # fingerprint of the model it was optimized for
+    info: dict = field(default_factory=dict)  # e.g. reconstruction errors, references used
+    correction: RigCorrection | None = None   # rig-space gain/offset fitted after z (None = identity)
 
 
 def available_presets(bundle_dir: str = "") -> list[str]:
@@ -17,5 +52,142 @@ def available_presets(bundle_dir: str = "") -> list[str]:
 def preset_latent(bundle_dir: str, name: str) -> np.ndarray:
     model = cached_bundle(bundle_dir or BUNDLED)
     if name not in model.presets:
-        raise LookupError(f"Style preset '{name}' is not in the model (it has: {', '.join(sorted(model.presets))})")
+        raise PresetError(f"Style preset '{name}' is not in the model (it has: {', '.join(sorted(model.presets))})")
     return model.presets[name]
+
+
+def check_preset(model, preset: Preset, where: str = "") -> None:
+    """Refuse a preset made for another model (or with the wrong latent size)."""
+    what = where or f"style preset '{preset.name}'"
+    fp = model_fingerprint(model)
+    if preset.model != fp:
+        raise PresetError(f"{what} was optimized for another model (fingerprint {preset.model!r}); the current "
+                          f"model's is {fp!r}. Optimize the style again with this model")
+    if preset.z.shape != (model.face.cfg.z_dim,):
+        raise PresetError(f"{what} has {preset.z.size} latent values, the model needs {model.face.cfg.z_dim}")
+
+
+def lookup(model, name: str, scene_presets: Mapping[str, Preset] | None = None) -> np.ndarray:
+    """z of a scene preset (checked against the model) or else of a bundled preset."""
+    return lookup_preset(model, name, scene_presets).z
+
+
+def lookup_preset(model, name: str, scene_presets: Mapping[str, Preset] | None = None) -> Preset:
+    """A scene preset (checked against the model) or else a bundled one, with its rig correction."""
+    scene_presets = scene_presets or {}
+    if name in scene_presets:
+        p = scene_presets[name]
+        check_preset(model, p)
+        return p
+    if name in model.presets:
+        return Preset(name, model.presets[name], model_fingerprint(model),
+                      correction=getattr(model, "preset_corrections", {}).get(name))
+    if name == "neutral":  # a bundle without presets: Generate's old default
+        return Preset(name, np.zeros(model.face.cfg.z_dim, np.float32), model_fingerprint(model))
+    have = sorted(model.presets) + sorted(scene_presets)
+    raise PresetError(f"Style preset '{name}' does not exist (available: {', '.join(have)})")
+
+
+@dataclass
+class StyleChoice:
+    z: np.ndarray
+    intensity: float
+    label: str
+    correction: RigCorrection | None = None
+
+    def face_output(self, face: np.ndarray) -> np.ndarray:
+        """The generated face rig values as this style delivers them (before intensity)."""
+        return face if self.correction is None else self.correction.apply(face)
+
+
+def choose_style(model, preset: str, scene_presets: Mapping[str, Preset] | None = None, blend_with: str = "",
+                 blend: float = 0.0, intensity: float = 1.0) -> StyleChoice:
+    """What Generate uses: z = (1 - blend) z(preset) + blend z(blend_with), and the output intensity.
+
+    blend 0 (or no second preset) is exactly the first preset; blend 1 exactly the second.
+    intensity scales the rig output around rest (core.latent.apply_intensity).
+    """
+    p1 = lookup_preset(model, preset, scene_presets)
+    label, n = preset, len(FACE_CHANNELS)
+    if blend_with and blend > 0.0:
+        p2 = lookup_preset(model, blend_with, scene_presets)
+        z = style_latent(p1.z, p2.z, blend)
+        corr = blend_corrections(p1.correction, p2.correction, blend, n)
+        label = f"{preset}·{blend_with} {blend:.2f}" if blend < 1.0 else blend_with
+    else:
+        z = style_latent(p1.z)
+        corr = p1.correction or RigCorrection.identity(n)
+    k = float(intensity)
+    if not math.isfinite(k) or not 0.0 <= k <= MAX_INTENSITY:
+        raise PresetError(f"Intensity {intensity} is outside [0, {MAX_INTENSITY:g}]")
+    if k != 1.0:
+        label += f" ×{k:.2f}"
+    return StyleChoice(z, k, label, None if corr.is_identity() else corr)
+
+
+# ---------------------------------------------------------------------------- JSON files
+def preset_to_json(preset: Preset) -> str:
+    data = {"format": FORMAT, "version": VERSION, "name": preset.name,
+            "z": [float(x) for x in np.asarray(preset.z, np.float32)], "model": preset.model}
+    if preset.correction is not None and not preset.correction.is_identity():
+        data["face_channels"] = list(FACE_CHANNELS)
+        data["rig_gain"] = [float(x) for x in preset.correction.gain]
+        data["rig_bias"] = [float(x) for x in preset.correction.bias]
+    if preset.info:
+        data["info"] = preset.info
+    return json.dumps(data, indent=1)
+
+
+def save_preset(preset: Preset, path: str | Path) -> Path:
+    path = Path(path)
+    if path.suffix.lower() != ".json":
+        path = path.with_suffix(".json")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(preset_to_json(preset))
+    tmp.replace(path)
+    return path
+
+
+def load_preset(path: str | Path, model=None) -> Preset:
+    """Read a preset file; with `model`, also refuse one made for another model."""
+    path = Path(path)
+    if not path.is_file():
+        raise PresetError(f"{path}: no such preset file")
+    try:
+        data = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise PresetError(f"{path}: not valid JSON ({e})") from e
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise PresetError(f"{path}: not a Voice2Face style preset (format should be '{FORMAT}')")
+    if data.get("version") != VERSION:
+        raise PresetError(f"{path}: preset version {data.get('version')!r} is not supported (this add-on reads "
+                          f"version {VERSION})")
+    z, name, fp = data.get("z"), data.get("name"), data.get("model")
+    if not isinstance(name, str) or not name.strip():
+        raise PresetError(f"{path}: the preset has no name")
+    if not isinstance(fp, str):
+        raise PresetError(f"{path}: the preset has no model fingerprint")
+    if (not isinstance(z, list) or not z or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                     for x in z)):
+        raise PresetError(f"{path}: 'z' must be a non-empty list of numbers")
+    arr = np.asarray(z, np.float32)
+    if not np.all(np.isfinite(arr)):
+        raise PresetError(f"{path}: 'z' holds non-finite values")
+    correction = None
+    if "rig_gain" in data or "rig_bias" in data:
+        if data.get("face_channels") != list(FACE_CHANNELS):
+            raise PresetError(f"{path}: the preset's face_channels differ from this add-on's template rig")
+        try:
+            gain = np.asarray(data["rig_gain"], np.float32)
+            bias = np.asarray(data["rig_bias"], np.float32)
+        except (KeyError, TypeError, ValueError) as e:
+            raise PresetError(f"{path}: 'rig_gain'/'rig_bias' must be lists of numbers ({e})") from e
+        if gain.shape != (len(FACE_CHANNELS),) or bias.shape != gain.shape or not np.all(np.isfinite(gain + bias)):
+            raise PresetError(f"{path}: 'rig_gain' and 'rig_bias' need {len(FACE_CHANNELS)} finite values each")
+        correction = RigCorrection(gain, bias)
+    preset = Preset(name.strip(), arr, fp, data.get("info") if isinstance(data.get("info"), dict) else {},
+                    correction)
+    if model is not None:
+        check_preset(model, preset, where=str(path))
+    return preset

@@ -1,0 +1,490 @@
+"""Headless batch over thousands of dialogue lines: the bpy-free half (see `operators/batch.py`).
+
+Inputs are a folder of audio files or a CSV manifest; each line becomes a curve file (below)
+and, in Blender, an Action. This module holds what needs no Blender: manifest parsing, sharding,
+the resume ledger, curve files, progress and the summary.
+
+Curve file (`<out>/curves/<line id>.json`, one per line; see docs/curve_format.md)::
+
+    {"format": "voice2face-curves", "version": 1, "line": "<line id>", "fps": 30,
+     "frame_count": n, "channels": ["jawOpen", ...], "values": [[v_ch0, v_ch1, ...], ...],
+     "audio": {"path": "<as given>", "seconds": s}, "model": "<bundle sha1>", "preset": "<name>"}
+
+`values[t][c]` is channel `channels[c]` at time t / fps seconds from the start of the audio,
+rounded to 6 decimals (rig values are in [0, 1]; jawOpen 1 = the jaw bone at JAW_MAX_ANGLE).
+The file is a pure function of the audio, the model and the preset: the same line gives the
+same bytes whatever the number of workers or shards.
+
+Resume ledger: `<out>/ledger/<shard>.jsonl`, one JSON object per finished line, appended by the
+process that made it (so concurrent workers and cluster jobs never write the same file). A line
+is skipped when an entry has the same audio (size and mtime, or else sha1), model, preset and
+the curve file still exists.
+"""
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import os
+import re
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+from urllib.parse import quote
+
+import numpy as np
+
+FORMAT = "voice2face-curves"
+VERSION = 1
+DECIMALS = 6
+AUDIO_SUFFIXES = (".wav", ".flac", ".ogg", ".oga", ".mp3", ".aif", ".aiff", ".m4a", ".opus")
+MAX_ACTION_NAME = 63  # bytes: Blender's ID name limit; Actions are named "V2F_<line id>"
+ACTION_PREFIX = "V2F_"
+MANIFEST_COLUMNS = ("line_id", "audio", "target", "preset")
+
+
+@dataclass(frozen=True)
+class Line:
+    """One dialogue line to animate."""
+
+    id: str
+    audio: Path                 # absolute
+    target: str = ""            # object name in the scene ("" = the default head)
+    preset: str = ""            # style preset ("" = the run's --preset)
+    source: str = ""            # where it came from, for messages ("manifest.csv:12")
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A line (or manifest row) that failed; reported in the summary, never fatal to the run."""
+
+    line: str
+    where: str
+    message: str
+
+
+# ---------------------------------------------------------------------------------------------
+# Inputs
+
+def check_line_id(line_id: str) -> str | None:
+    """None if `line_id` is usable, else why not."""
+    if not line_id:
+        return "empty line id"
+    if line_id != line_id.strip():
+        return f"line id '{line_id}' has leading or trailing spaces"
+    if any(ord(c) < 32 for c in line_id):
+        return f"line id {line_id!r} has control characters"
+    if len((ACTION_PREFIX + line_id).encode()) > MAX_ACTION_NAME:
+        return (f"line id '{line_id}' is too long: the Action name '{ACTION_PREFIX}{line_id}' would exceed "
+                f"Blender's {MAX_ACTION_NAME}-byte limit")
+    return None
+
+
+def parse_manifest(path: str | os.PathLike) -> tuple[list[Line], list[Problem]]:
+    """Lines of a CSV manifest and the problems of its bad rows (which are left out).
+
+    Columns: line_id, audio, target (optional), preset (optional). A header row naming them is
+    optional (without one, that column order is assumed). Relative audio paths are relative to
+    the manifest's folder. Blank lines and lines starting with '#' are ignored.
+    """
+    path = Path(path)
+    base = path.resolve().parent
+    lines: list[Line] = []
+    problems: list[Problem] = []
+    seen: dict[str, str] = {}
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as e:
+        return [], [Problem("", str(path), f"cannot read the manifest: {e}")]
+    rows = list(csv.reader(text.splitlines()))
+    columns = list(MANIFEST_COLUMNS)
+    start = 0
+    for i, row in enumerate(rows):
+        if not row or not "".join(row).strip() or row[0].lstrip().startswith("#"):
+            continue
+        head = [c.strip().lower() for c in row]
+        if head and head[0] in ("line_id", "id", "line"):
+            aliases = {"id": "line_id", "line": "line_id", "path": "audio", "file": "audio", "style": "preset",
+                       "object": "target"}
+            columns = [aliases.get(c, c) for c in head]
+            unknown = [c for c in columns if c not in MANIFEST_COLUMNS]
+            if "audio" not in columns or unknown:
+                return [], [Problem("", f"{path}:{i + 1}", f"bad header {row}: columns are "
+                                    f"{', '.join(MANIFEST_COLUMNS)} (target and preset optional)")]
+            start = i + 1
+        break
+    for i in range(start, len(rows)):
+        row = rows[i]
+        where = f"{path.name}:{i + 1}"
+        if not row or not "".join(row).strip() or row[0].lstrip().startswith("#"):
+            continue
+        if len(row) > len(columns):
+            problems.append(Problem(row[0].strip(), where, f"{len(row)} columns, expected at most {len(columns)} "
+                                    f"({', '.join(columns)})"))
+            continue
+        rec = dict(zip(columns, (c.strip() for c in row)))
+        line_id, audio = rec.get("line_id", ""), rec.get("audio", "")
+        bad = check_line_id(line_id)
+        if bad is None and not audio:
+            bad = "no audio path"
+        if bad is None and line_id in seen:
+            bad = f"duplicate line id '{line_id}' (first at {seen[line_id]})"
+        if bad is not None:
+            problems.append(Problem(line_id, where, bad))
+            continue
+        seen[line_id] = where
+        p = Path(os.path.expanduser(audio))
+        lines.append(Line(line_id, p if p.is_absolute() else base / p, rec.get("target", ""), rec.get("preset", ""),
+                          where))
+    return lines, problems
+
+
+def scan_folder(folder: str | os.PathLike) -> tuple[list[Line], list[Problem]]:
+    """Every audio file under `folder` (recursively), line id = its path without suffix, '/'-separated."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return [], [Problem("", str(folder), "not a folder")]
+    found: dict[str, list[Path]] = {}
+    for p in sorted(folder.rglob("*")):
+        if p.is_file() and p.suffix.lower() in AUDIO_SUFFIXES and not any(s.startswith(".") for s in p.parts):
+            found.setdefault(p.relative_to(folder).with_suffix("").as_posix(), []).append(p)
+    lines, problems = [], []
+    for line_id, paths in found.items():
+        bad = check_line_id(line_id)
+        if bad is None and len(paths) > 1:
+            bad = f"several files for line '{line_id}': {', '.join(p.name for p in paths)}"
+        if bad is not None:
+            problems.append(Problem(line_id, str(paths[0]), bad))
+        else:
+            lines.append(Line(line_id, paths[0].resolve(), source=str(paths[0])))
+    return lines, problems
+
+
+def read_inputs(source: str | os.PathLike) -> tuple[list[Line], list[Problem]]:
+    """A folder of audio files or a CSV manifest."""
+    p = Path(source)
+    if p.is_dir():
+        return scan_folder(p)
+    if not p.is_file():
+        return [], [Problem("", str(p), "no such folder or manifest file")]
+    return parse_manifest(p)
+
+
+def parse_shard(spec: str) -> tuple[int, int]:
+    """'i/N' (0 <= i < N) -> (i, N); ValueError with the rule otherwise."""
+    m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", spec or "")
+    if not m or not 0 <= int(m.group(1)) < int(m.group(2)):
+        raise ValueError(f"--shard '{spec}': expected i/N with 0 <= i < N, e.g. 0/4 … 3/4")
+    return int(m.group(1)), int(m.group(2))
+
+
+def shard(lines: Sequence[Line], index: int, count: int) -> list[Line]:
+    """Lines of shard `index` of `count`: every count-th line of the input's order, from `index`.
+
+    The shards of one input are disjoint and cover it; the split depends only on the input's
+    order, so every job of a cluster array computes the same split from the same manifest.
+    """
+    return list(lines[index::count])
+
+
+def shard_name(index: int, count: int) -> str:
+    return f"shard-{index}-of-{count}"
+
+
+# ---------------------------------------------------------------------------------------------
+# Curve files
+
+def curve_filename(line_id: str) -> str:
+    """File name of a line's curve file: the id, percent-encoded where not [A-Za-z0-9._-] ('/' too)."""
+    name = quote(line_id, safe="-_.")
+    return ("%2E" + name[1:] if name.startswith(".") else name) + ".json"
+
+
+def curve_document(line: str, fps: float, channels: Sequence[str], values: np.ndarray, audio_path: str,
+                   seconds: float, model: str, preset: str) -> dict:
+    values = np.asarray(values, np.float64)
+    if values.shape[1:] != (len(channels),):
+        raise ValueError(f"values {values.shape} do not match {len(channels)} channels")
+    rows = np.round(values, DECIMALS) + 0.0  # + 0.0 turns -0.0 into 0.0
+    return {"format": FORMAT, "version": VERSION, "line": line, "fps": fps, "frame_count": int(len(values)),
+            "channels": list(channels), "values": rows.tolist(),
+            "audio": {"path": audio_path, "seconds": round(float(seconds), 6)}, "model": model, "preset": preset}
+
+
+def dumps_curves(doc: dict) -> bytes:
+    """Deterministic bytes: fixed key order, one frame per line (diff- and grep-friendly)."""
+    head = {k: v for k, v in doc.items() if k != "values"}
+    text = json.dumps(head, ensure_ascii=False)[:-1]
+    frames = ",\n".join(json.dumps(row) for row in doc["values"])
+    return (text + ', "values": [\n' + frames + "\n]}\n").encode()
+
+
+def write_curves(path: Path, doc: dict) -> bytes:
+    """Write atomically (temp file + rename); returns the bytes written."""
+    data = dumps_curves(doc)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+    return data
+
+
+def read_curves(path: str | os.PathLike) -> dict:
+    """A curve file, validated; ValueError names the file and the problem."""
+    try:
+        doc = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: not a readable curve file ({e})") from e
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT or doc.get("version") != VERSION:
+        raise ValueError(f"{path}: not a {FORMAT} version {VERSION} file")
+    vals = np.asarray(doc["values"], np.float64)
+    if vals.ndim != 2 or vals.shape != (doc["frame_count"], len(doc["channels"])):
+        raise ValueError(f"{path}: values are {vals.shape}, expected ({doc['frame_count']}, {len(doc['channels'])})")
+    return doc
+
+
+# ---------------------------------------------------------------------------------------------
+# Resume ledger
+
+def file_sha1(path: str | os.PathLike, block: int = 1 << 20) -> str:
+    h = hashlib.sha1()
+    with open(path, "rb") as f:
+        while chunk := f.read(block):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def audio_stamp(path: Path, sha1: str | None = None) -> dict:
+    st = path.stat()
+    return {"path": str(path), "size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha1": sha1 or file_sha1(path)}
+
+
+def bundle_fingerprint(folder: str | os.PathLike) -> str:
+    """sha1 (first 16 hex) over the bundle's manifest and tensors: changes with any retraining."""
+    h = hashlib.sha1()
+    for name in ("manifest.json", "model.safetensors"):
+        h.update(name.encode())
+        h.update(bytes.fromhex(file_sha1(Path(folder) / name)))
+    return h.hexdigest()[:16]
+
+
+def style_fingerprint(style) -> str:
+    """Hash of what a preset does to the output (its z and rig correction): a changed preset reruns."""
+    sha = hashlib.sha1(np.asarray(style.z, np.float32).tobytes())
+    if style.correction is not None:
+        sha.update(np.asarray(style.correction.gain, np.float32).tobytes())
+        sha.update(np.asarray(style.correction.bias, np.float32).tobytes())
+    return sha.hexdigest()[:16]
+
+
+class Ledger:
+    """Finished lines of an output folder, read from all `ledger/*.jsonl`; appends to this process's file."""
+
+    def __init__(self, out: Path, name: str):
+        self.out = Path(out)
+        self.dir = self.out / "ledger"
+        self.path = self.dir / f"{name}.jsonl"
+        self.entries: dict[str, dict] = {}
+        self.reload()
+
+    def reload(self) -> None:
+        self.entries.clear()
+        for p in sorted(self.dir.glob("*.jsonl")) if self.dir.is_dir() else []:
+            for text in p.read_text(encoding="utf-8", errors="replace").splitlines():
+                try:
+                    e = json.loads(text)
+                except json.JSONDecodeError:
+                    continue  # a line cut short by a crash: that line is simply redone
+                if isinstance(e, dict) and "line" in e:
+                    prev = self.entries.get(e["line"])
+                    if prev is None or e.get("time", 0) >= prev.get("time", 0):
+                        self.entries[e["line"]] = e
+
+    def is_done(self, line: Line, model: str, preset: str, preset_z: str) -> bool:
+        e = self.entries.get(line.id)
+        if e is None or e.get("model") != model or e.get("preset") != preset or e.get("preset_z") != preset_z:
+            return False
+        if not (self.out / e.get("curves", "")).is_file():
+            return False
+        a = e.get("audio", {})
+        try:
+            st = line.audio.stat()
+        except OSError:
+            return False
+        if a.get("path") != str(line.audio) or a.get("size") != st.st_size:
+            return False
+        return a.get("mtime_ns") == st.st_mtime_ns or a.get("sha1") == file_sha1(line.audio)
+
+    def add(self, entry: dict) -> None:
+        self.dir.mkdir(parents=True, exist_ok=True)
+        entry = dict(entry, time=time.time())
+        with open(self.path, "a", encoding="utf-8") as f:
+            f.write(json.dumps(entry, ensure_ascii=False) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        self.entries[entry["line"]] = entry
+
+
+# ---------------------------------------------------------------------------------------------
+# Progress and summary
+
+def _clock(s: float) -> str:
+    if s != s or s == float("inf"):
+        return "?"
+    s = max(0, int(round(s)))
+    return f"{s // 3600:d}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+class BatchProgress:
+    """Lines done, failed, throughput and time left: redrawn in place on a terminal, a log line
+    every `every_s` seconds otherwise (cluster logs)."""
+
+    def __init__(self, total: int, stream=None, every_s: float = 10.0, tty: bool | None = None):
+        self.total, self.stream = total, stream or sys.stderr
+        self.tty = self.stream.isatty() if tty is None else tty
+        self.every_s = 0.2 if self.tty else every_s
+        self.done = self.failed = self.skipped = 0
+        self.audio_s = 0.0
+        self.t0 = self.last = time.monotonic()
+
+    def update(self, status: str, audio_s: float = 0.0, force: bool = False) -> None:
+        if status == "ok":
+            self.done += 1
+            self.audio_s += audio_s
+        elif status == "failed":
+            self.failed += 1
+        elif status == "skipped":
+            self.skipped += 1
+        self.draw(force)
+
+    def line(self) -> str:
+        elapsed = max(time.monotonic() - self.t0, 1e-9)
+        finished = self.done + self.failed + self.skipped
+        worked = self.done + self.failed
+        rate = worked / elapsed
+        left = (self.total - finished) / rate if rate > 0 else float("inf")
+        width = 24
+        filled = int(width * finished / max(self.total, 1))
+        return (f"[{'#' * filled}{'.' * (width - filled)}] {finished}/{self.total} lines "
+                f"({self.done} done, {self.skipped} skipped, {self.failed} failed) | {rate:.2f} lines/s, "
+                f"{self.audio_s / elapsed:.1f} audio-s/s | elapsed {_clock(elapsed)} left {_clock(left)}")
+
+    def draw(self, force: bool = False) -> None:
+        now = time.monotonic()
+        finished = self.done + self.failed + self.skipped
+        if not force and now - self.last < self.every_s and finished < self.total:
+            return
+        self.last = now
+        if self.tty:
+            self.stream.write("\r" + self.line() + ("\n" if finished >= self.total else ""))
+        else:
+            self.stream.write(self.line() + "\n")
+        self.stream.flush()
+
+
+@dataclass
+class Summary:
+    total: int = 0
+    done: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    problems: list[Problem] = field(default_factory=list)
+    audio_seconds: float = 0.0
+    wall_seconds: float = 0.0
+    outputs: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+    def text(self) -> str:
+        rate = self.audio_seconds / self.wall_seconds if self.wall_seconds > 0 else 0.0
+        out = [f"Voice2Face batch: {self.total} lines: {len(self.done)} generated, {len(self.skipped)} skipped "
+               f"(unchanged since the last run), {len(self.problems)} failed",
+               f"  {self.audio_seconds:.1f} s of audio in {self.wall_seconds:.1f} s wall ({rate:.1f}x real time)"]
+        for k, v in self.outputs.items():
+            out.append(f"  {k}: {v}")
+        if self.problems:
+            out.append("  FAILED:")
+            for p in self.problems:
+                out.append(f"    {p.line or '-'} ({p.where}): {p.message}")
+        return "\n".join(out)
+
+    def to_dict(self) -> dict:
+        return {"total": self.total, "done": self.done, "skipped": self.skipped,
+                "failed": [p.__dict__ for p in self.problems], "audio_seconds": self.audio_seconds,
+                "wall_seconds": self.wall_seconds, "outputs": self.outputs}
+
+
+# ---------------------------------------------------------------------------------------------
+# Events between worker processes and their parent (one JSON object per stdout line)
+
+EVENT_PREFIX = "@@voice2face-batch "
+
+
+def emit_event(stream, **event) -> None:
+    stream.write(EVENT_PREFIX + json.dumps(event, ensure_ascii=False) + "\n")
+    stream.flush()
+
+
+def parse_event(text: str) -> dict | None:
+    if not text.startswith(EVENT_PREFIX):
+        return None
+    try:
+        return json.loads(text[len(EVENT_PREFIX):])
+    except json.JSONDecodeError:
+        return None
+
+
+def iter_pending(lines: Iterable[Line], is_done: Callable[[Line], bool]) -> tuple[list[Line], list[Line]]:
+    """(to do, already done) in input order."""
+    todo, done = [], []
+    for ln in lines:
+        (done if is_done(ln) else todo).append(ln)
+    return todo, done
+
+
+# ---------------------------------------------------------------------------------------------
+# One line
+
+MAX_LINE_SECONDS = 4 * 3600.0  # inference is chunked, so long lines are fine (the UI's limit is 30 min)
+
+
+def curve_path(out: Path, line_id: str) -> Path:
+    return Path(out) / "curves" / curve_filename(line_id)
+
+
+def generate_line(line: Line, model, style, preset: str, model_fp: str, out: Path, ledger: Ledger,
+                  max_seconds: float = MAX_LINE_SECONDS) -> tuple[float, Problem | None]:
+    """Audio -> curve file + ledger entry. Returns (audio seconds, None) or (0, the problem).
+
+    Any error is caught and returned: a bad file never stops the batch.
+    """
+    from . import channels
+    from .audio import SAMPLE_RATE, AudioError, load_audio
+    from .inference import rig_curves
+
+    where = line.source or str(line.audio)
+    try:
+        samples = load_audio(line.audio, max_seconds=max_seconds)
+        stamp = audio_stamp(line.audio)
+        curves = rig_curves(model, samples, style.z)
+        seconds = len(samples) / SAMPLE_RATE
+        fps = int(channels.FPS) if float(channels.FPS).is_integer() else channels.FPS
+        doc = curve_document(line.id, fps, channels.FACE_CHANNELS + channels.TONGUE_CHANNELS,
+                             np.concatenate([style.face_output(curves.face), curves.tongue], 1), str(line.audio),
+                             seconds, model_fp,
+                             preset)
+        path = curve_path(out, line.id)
+        data = write_curves(path, doc)
+        ledger.add({"line": line.id, "audio": stamp, "model": model_fp, "preset": preset,
+                    "preset_z": style_fingerprint(style), "curves": path.relative_to(out).as_posix(),
+                    "curves_sha1": hashlib.sha1(data).hexdigest(), "seconds": seconds})
+        return seconds, None
+    except AudioError as e:
+        return 0.0, Problem(line.id, where, str(e))
+    except MemoryError:
+        return 0.0, Problem(line.id, where, "out of memory")
+    except Exception as e:  # noqa: BLE001 - one bad line must not end a 100k-line batch
+        return 0.0, Problem(line.id, where, f"{type(e).__name__}: {e}")

@@ -1,0 +1,130 @@
+"""The Blender half of the headless batch (`scripts/batch.py`): scene, targets, Actions, output .blend.
+
+The curve files written by `core.batch` are the source of truth: the .blend is built from them
+(every finished line of the run, including lines finished by earlier runs, other workers or
+other cluster jobs), so it always matches the curve files and needs no merging of partial
+.blend files.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Callable
+
+import bpy
+import numpy as np
+
+from ..core import channels
+from ..core.batch import Line, Problem, read_curves
+from . import keying, targets
+from .blender_head import build_template_head
+
+
+def open_scene(scene_path: str | Path | None) -> bpy.types.Scene:
+    """The scene to key into: `scene_path` if given, else the file Blender was started with
+    (`blender --background scene.blend …`), else an empty scene."""
+    if scene_path:
+        bpy.ops.wm.open_mainfile(filepath=str(scene_path))
+    elif not bpy.data.filepath:
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+    return bpy.context.scene
+
+
+def _face_channel_count(obj: bpy.types.Object) -> int:
+    keys = obj.data.shape_keys if obj.type == "MESH" else None
+    return 0 if keys is None else sum(n in keys.key_blocks for n in channels.FACE_CHANNELS)
+
+
+def _tongue_for(head: bpy.types.Object, rig: bpy.types.Object | None, scene) -> bpy.types.Object | None:
+    settings = getattr(scene, "voice2face", None)
+    if settings is not None and settings.tongue is not None and settings.head in (None, head):
+        return settings.tongue
+    best = None
+    for obj in scene.objects:
+        keys = obj.data.shape_keys if obj.type == "MESH" and obj is not head else None
+        if keys is None or not any(n in keys.key_blocks for n in channels.TONGUE_CHANNELS):
+            continue
+        if rig is not None and targets.find_rig(obj) is rig:
+            return obj
+        best = best or obj
+    return best
+
+
+def default_head(scene, log: Callable[[str], None] = print) -> bpy.types.Object:
+    """The panel's head, else the mesh with the most face shape keys, else a new template head."""
+    settings = getattr(scene, "voice2face", None)
+    if settings is not None and settings.head is not None:
+        return settings.head
+    heads = sorted((o for o in scene.objects if _face_channel_count(o)), key=lambda o: (-_face_channel_count(o), o.name))
+    if heads:
+        return heads[0]
+    head, _, _ = build_template_head(bpy.context)
+    log(f"no head in the scene: added the template head '{head.name}'")
+    return head
+
+
+def character(scene, name: str, log: Callable[[str], None] = print) -> targets.Character:
+    """The character whose head mesh is object `name` ("" = `default_head`); LookupError if unusable."""
+    if name:
+        head = scene.objects.get(name)
+        if head is None:
+            raise LookupError(f"target object '{name}' is not in scene '{scene.name}'")
+        if head.type != "MESH":
+            raise LookupError(f"target '{name}' is a {head.type.lower()}, not the head mesh")
+    else:
+        head = default_head(scene, log)
+    rig = targets.find_rig(head)
+    return targets.Character(head, _tongue_for(head, rig, scene), rig)
+
+
+def retime(values: np.ndarray, src_fps: float, n_frames: int, fps: float) -> np.ndarray:
+    """(n, C) curves at src_fps sampled (linearly) at frames 0..n_frames-1 of `fps`."""
+    pos = np.arange(n_frames) / fps * src_fps
+    src = np.arange(len(values))
+    return np.stack([np.interp(pos, src, values[:, i]) for i in range(values.shape[1])], 1).astype(np.float32)
+
+
+def key_curves(line_id: str, doc: dict, chans: list[keying.ChannelTarget], scene) -> bpy.types.Action:
+    """Key a curve document onto the resolved targets: one Action 'V2F_<line>' with a fake user,
+    starting at the scene's first frame, at the scene's frame rate."""
+    fps = scene.render.fps / scene.render.fps_base
+    n = max(1, math.ceil(doc["audio"]["seconds"] * fps))
+    values = retime(np.asarray(doc["values"], np.float32), float(doc["fps"]), n, fps)
+    by_name = dict(zip(doc["channels"], values.T))
+    frames = scene.frame_start + np.arange(n, dtype=np.float64)
+    action, _ = keying.key_line(line_id, [c for c in chans if c.channel in by_name], frames, by_name, fake_user=True)
+    return action
+
+
+def build_blend(items: list[tuple[Line, Path]], out_blend: Path, scene_path: str | Path | None, default_target: str,
+                log: Callable[[str], None] = print) -> list[Problem]:
+    """Key every (line, curve file) into the scene and save it as `out_blend`; problems per line."""
+    scene = open_scene(scene_path)
+    problems: list[Problem] = []
+    resolved: dict[str, tuple[list[keying.ChannelTarget], list[str]] | Exception] = {}
+    for line, curve_path in items:
+        name = line.target or default_target
+        if name not in resolved:
+            try:
+                ch = character(scene, name, log)
+                chans, missing = targets.resolve_targets(ch)
+                if not chans:
+                    raise LookupError(f"'{ch.head.name}' has none of the model's channels (ARKit shape keys "
+                                      f"such as {', '.join(channels.FACE_CHANNELS[:3])} or a 'jaw' bone)")
+                targets.use_euler_jaw(chans)
+                if missing:
+                    log(f"'{ch.head.name}' lacks {len(missing)} channels: {', '.join(missing)}")
+                resolved[name] = (chans, missing)
+            except LookupError as e:
+                resolved[name] = e
+        r = resolved[name]
+        if isinstance(r, Exception):
+            problems.append(Problem(line.id, line.source or str(line.audio), str(r)))
+            continue
+        try:
+            key_curves(line.id, read_curves(curve_path), r[0], scene)
+        except (ValueError, KeyError) as e:
+            problems.append(Problem(line.id, str(curve_path), f"cannot key the curve file: {e}"))
+    out_blend.parent.mkdir(parents=True, exist_ok=True)
+    bpy.ops.wm.save_as_mainfile(filepath=str(out_blend), copy=True)
+    return problems
