@@ -9,6 +9,7 @@ import numpy as np
 
 from . import audio, features, rig
 from .models import GOLD
+from .phonemes import BILABIALS
 
 QUALITY = {"gold": 0, "silver": 1}
 assert QUALITY["gold"] == GOLD
@@ -23,6 +24,7 @@ class Utterance:
     windows: np.ndarray           # (n_frames + 2, 64) bin indices of each frame's window
     face_rig: np.ndarray          # (n_frames, P) rig curves (for silver: degraded, mesh use only)
     tongue_rig: np.ndarray | None  # (n_frames, Pt), None where the utterance has no tongue
+    bilabial_times: np.ndarray     # centres (s) of the utterance's /p b m/ segments
     face: np.ndarray | None = None    # (n_frames, D) normalized face offsets, set by `normalize`
     tongue: np.ndarray | None = None  # (n_frames, Dt) normalized tongue offsets
 
@@ -55,6 +57,8 @@ def load_utterance(npz_path: Path) -> Utterance:
         feats=features.normalize_utterance(feats).astype(np.float32),
         windows=features.window_indices(n, offset),
         face_rig=face_rig, tongue_rig=data["tongue"].astype(np.float32) if has_tongue else None,
+        bilabial_times=np.array([(s + e) / 2 for s, e, p in zip(data["phones_start"], data["phones_end"],
+                                                                 data["phones"]) if p in BILABIALS]),
     )
 
 

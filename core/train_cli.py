@@ -18,12 +18,13 @@ import torch
 
 from . import corpus as corpus_builder
 from . import template_head
+from .channels import FPS
 from .dataset import Corpus, Utterance, load_corpus
 from .inference import Voice2FaceModel
 from .latent import Clip, optimize_latent
 from .models import CVAE, CVAEConfig, FaceMesh2Rig
 from .tongue_mesh2rig import TongueMesh2Rig
-from .training import (CVAETrainConfig, LipContactLoss, Mesh2RigTrainConfig, NormalLoss, fan_triangles, train_cvae,
+from .training import (CVAETrainConfig, Mesh2RigTrainConfig, NormalLoss, fan_triangles, train_cvae,
                        train_face_mesh2rig)
 
 PRESET_CLIP_FRAMES = 20  # paper 3.1.2: short validation clips of ca. 20 frames
@@ -40,11 +41,12 @@ def face_normal_loss(scale: float) -> NormalLoss:
 
 
 def neutral_clips(utts: list[Utterance], rng: np.random.Generator, n_clips: int = 24) -> list[Clip]:
-    """Short clips of neutral validation speakers, each holding a lip closure and some silence."""
+    """Short clips of neutral validation speakers, each centred on a lip closure (paper 3.1.2)."""
     clips = []
-    for i in rng.permutation(len(utts))[:n_clips]:
+    for i in rng.permutation([i for i, u in enumerate(utts) if len(u.bilabial_times)])[:n_clips]:
         u = utts[i]
-        t0 = int(rng.integers(0, max(1, u.n_frames - PRESET_CLIP_FRAMES)))
+        centre = int(rng.choice(u.bilabial_times) * FPS)
+        t0 = max(0, min(u.n_frames - PRESET_CLIP_FRAMES, centre - PRESET_CLIP_FRAMES // 2))
         n = min(PRESET_CLIP_FRAMES, u.n_frames - t0)
         windows = u.windows[t0:t0 + n + 2]
         lo, hi = int(windows.min()), int(windows.max()) + 1  # only the bins these windows read
@@ -68,11 +70,8 @@ def train_all(data: Corpus, work: Path, face_cfg: CVAETrainConfig, tongue_cfg: C
     face = CVAE(CVAEConfig(out_dim=d_face))
     tongue = CVAE(CVAEConfig(out_dim=d_tongue, z_dim=4))
     summary: dict = {}
-    head = template_head.template_head()
-    lips = LipContactLoss(template_head.active_vertices(), head.vertex_groups["lip_upper_center"],
-                          head.vertex_groups["lip_lower_center"])
     hist = train_cvae(face, data.train, "face", face_cfg, work / "face_cvae.pt", face_normal_loss(data.face_scale),
-                      log, "face cVAE", lips)
+                      log, "face cVAE")
     summary["face_cvae_loss_last100"] = float(np.mean(hist[-100:])) if hist else None
     hist = train_cvae(tongue, data.train, "tongue", tongue_cfg, work / "tongue_cvae.pt", None, log, "tongue cVAE")
     summary["tongue_cvae_loss_last100"] = float(np.mean(hist[-100:])) if hist else None

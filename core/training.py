@@ -30,7 +30,6 @@ class CVAETrainConfig:
     lr: float = 1e-3
     kl_weight: float = 0.01     # per nat, against the per-dimension MSE: keeps z to style, not phones
     normal_weight: float = 1.0  # vertex-normal cosine loss (Eq. 6)
-    lip_weight: float = 1.0     # lip contact loss (ours, not the paper's): see LipContactLoss
     checkpoint_s: float = 120.0
     observation_var: float = 0.5  # fixed variance of the Gaussian likelihood (Eq. 4), normalized units
     seed: int = 0
@@ -97,28 +96,8 @@ class NormalLoss:
         return 1 - (self.normals(pred) * self.normals(target)).sum(2).mean()
 
 
-class LipContactLoss:
-    """Squared error of the vector from the lower to the upper lip centre, in normalized offsets.
-
-    The lip gap that decides a /p b m/ closure is millimetres against centimetres of jaw travel,
-    so in the whole-mesh likelihood an unsealed closure costs almost nothing and regression to the
-    mean leaves the lips ~2 mm apart. This term prices the gap itself.
-    """
-
-    def __init__(self, active: np.ndarray, upper: np.ndarray, lower: np.ndarray):
-        self.upper = torch.from_numpy(np.searchsorted(active, upper)).long()
-        self.lower = torch.from_numpy(np.searchsorted(active, lower)).long()
-
-    def gap(self, offsets: torch.Tensor) -> torch.Tensor:
-        o = offsets.reshape(*offsets.shape[:-1], -1, 3)
-        return o[..., self.upper, :].mean(-2) - o[..., self.lower, :].mean(-2)
-
-    def __call__(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        return ((self.gap(pred) - self.gap(target)) ** 2).sum(-1).mean()
-
-
 def cvae_losses(model: CVAE, batch: Batch, cfg: CVAETrainConfig, normal_loss: NormalLoss | None,
-                lip_loss: LipContactLoss | None = None) -> dict[str, torch.Tensor]:
+                ) -> dict[str, torch.Tensor]:
     """Eq. 4-7 with temporal latent stability: z_t from frame t decodes frames t, t+1, t+2."""
     u, rows = batch.windows.shape[:2]
     n = rows - 4
@@ -142,9 +121,7 @@ def cvae_losses(model: CVAE, batch: Batch, cfg: CVAETrainConfig, normal_loss: No
         "kl": 0.5 * (mu ** 2 + logvar.exp() - 1 - logvar).sum(1).mean(),
     }
     out["normal"] = normal_loss(pred[:, 0], tgt[:, 0]) if normal_loss is not None else torch.zeros(())
-    out["lip"] = lip_loss(pred, tgt) if lip_loss is not None else torch.zeros(())
-    out["loss"] = (out["nll"] + cfg.kl_weight * out["kl"] + cfg.normal_weight * out["normal"]
-                   + cfg.lip_weight * out["lip"])
+    out["loss"] = out["nll"] + cfg.kl_weight * out["kl"] + cfg.normal_weight * out["normal"]
     return out
 
 
@@ -194,8 +171,7 @@ def _start_or_resume(module: torch.nn.Module, lr: float, seed: int, ckpt_path: P
 
 
 def train_cvae(model: CVAE, utts: list[Utterance], target: str, cfg: CVAETrainConfig, ckpt_path: Path,
-               normal_loss: NormalLoss | None = None, log: Log = print, name: str = "cvae",
-               lip_loss: LipContactLoss | None = None) -> list[float]:
+               normal_loss: NormalLoss | None = None, log: Log = print, name: str = "cvae") -> list[float]:
     """Train (or resume) a cVAE on `target` ("face" or "tongue") offsets; returns the loss history."""
     utts = [u for u in utts if getattr(u, target) is not None]
     rng, opt, ckpt, start = _start_or_resume(model, cfg.lr, cfg.seed, ckpt_path, cfg.checkpoint_s)
@@ -206,7 +182,7 @@ def train_cvae(model: CVAE, utts: list[Utterance], target: str, cfg: CVAETrainCo
         for group in opt.param_groups:  # cosine decay, a pure function of the step so resuming matches
             group["lr"] = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / cfg.steps))
         batch = sample_batch(utts, target, rng, cfg.chunks, cfg.chunk_frames)
-        losses = cvae_losses(model, batch, cfg, normal_loss, lip_loss)
+        losses = cvae_losses(model, batch, cfg, normal_loss)
         opt.zero_grad()
         losses["loss"].backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)

@@ -35,7 +35,8 @@ def synthetic_utterances(n: int = 6, seed: int = 0) -> list[Utterance]:
         windows = features.window_indices(n_frames, features.padding_offset())
         centre = windows[2:, features.WINDOW_BINS // 2]
         face = np.tanh(feats[centre] @ proj / 6).astype(np.float32)
-        utts.append(Utterance(f"u{i}", "s0", 0, feats, windows, np.zeros((n_frames, 3), np.float32), None, face))
+        utts.append(Utterance(f"u{i}", "s0", 0, feats, windows, np.zeros((n_frames, 3), np.float32), None,
+                              bilabial_times=np.array([]), face=face))
     return utts
 
 
