@@ -16,6 +16,7 @@ import numpy as np
 
 from ..core import channels
 from ..core.batch import Line, Problem, read_curves
+from ..core.retime import curves_at_times
 from . import keying, targets
 from .blender_head import build_template_head
 
@@ -33,21 +34,6 @@ def open_scene(scene_path: str | Path | None) -> bpy.types.Scene:
 def _face_channel_count(obj: bpy.types.Object) -> int:
     keys = obj.data.shape_keys if obj.type == "MESH" else None
     return 0 if keys is None else sum(n in keys.key_blocks for n in channels.FACE_CHANNELS)
-
-
-def _tongue_for(head: bpy.types.Object, rig: bpy.types.Object | None, scene) -> bpy.types.Object | None:
-    settings = getattr(scene, "voice2face", None)
-    if settings is not None and settings.tongue is not None and settings.head in (None, head):
-        return settings.tongue
-    best = None
-    for obj in scene.objects:
-        keys = obj.data.shape_keys if obj.type == "MESH" and obj is not head else None
-        if keys is None or not any(n in keys.key_blocks for n in channels.TONGUE_CHANNELS):
-            continue
-        if rig is not None and targets.find_rig(obj) is rig:
-            return obj
-        best = best or obj
-    return best
 
 
 def default_head(scene, log: Callable[[str], None] = print) -> bpy.types.Object:
@@ -73,15 +59,10 @@ def character(scene, name: str, log: Callable[[str], None] = print) -> targets.C
             raise LookupError(f"target '{name}' is a {head.type.lower()}, not the head mesh")
     else:
         head = default_head(scene, log)
+    settings = getattr(scene, "voice2face", None)
     rig = targets.find_rig(head)
-    return targets.Character(head, _tongue_for(head, rig, scene), rig)
-
-
-def retime(values: np.ndarray, src_fps: float, n_frames: int, fps: float) -> np.ndarray:
-    """(n, C) curves at src_fps sampled (linearly) at frames 0..n_frames-1 of `fps`."""
-    pos = np.arange(n_frames) / fps * src_fps
-    src = np.arange(len(values))
-    return np.stack([np.interp(pos, src, values[:, i]) for i in range(values.shape[1])], 1).astype(np.float32)
+    tongue = settings.tongue if settings is not None and settings.head in (None, head) else None
+    return targets.Character(head, tongue or targets.find_tongue(head, rig), rig)
 
 
 def key_curves(line_id: str, doc: dict, chans: list[keying.ChannelTarget], scene) -> bpy.types.Action:
@@ -89,7 +70,7 @@ def key_curves(line_id: str, doc: dict, chans: list[keying.ChannelTarget], scene
     starting at the scene's first frame, at the scene's frame rate."""
     fps = scene.render.fps / scene.render.fps_base
     n = max(1, math.ceil(doc["audio"]["seconds"] * fps))
-    values = retime(np.asarray(doc["values"], np.float32), float(doc["fps"]), n, fps)
+    values = curves_at_times(np.asarray(doc["values"], np.float32), np.arange(n) / fps, float(doc["fps"]))
     by_name = dict(zip(doc["channels"], values.T))
     frames = scene.frame_start + np.arange(n, dtype=np.float64)
     action, _ = keying.key_line(line_id, [c for c in chans if c.channel in by_name], frames, by_name, fake_user=True)

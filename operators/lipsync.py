@@ -14,6 +14,7 @@ import numpy as np
 from ..core import channels
 from ..core.inference import generate
 from ..core.latent import apply_intensity
+from ..core.retime import curves_at_times
 from ..weights_io.bundle import BUNDLED, cached_bundle
 from ..weights_io.presets import choose_style
 from . import keying, sound, targets
@@ -71,7 +72,7 @@ def generate_for_strip(context, strip_name: str = "") -> LipSyncResult:
     curves = generate(model, samples, style.z)
     frames, times = sound.strip_frames(strip, scene)
     out = np.concatenate([style.face_output(curves.face), curves.tongue], 1)
-    values = model_frames_at(apply_intensity(out, style.intensity), times)
+    values = curves_at_times(apply_intensity(out, style.intensity), times)
     by_name = dict(zip(channels.FACE_CHANNELS + channels.TONGUE_CHANNELS, values.T))
     targets.use_euler_jaw(chans)
     action, kept = keying.key_line(strip.name, chans, frames, by_name)
@@ -83,10 +84,3 @@ def scene_style(settings, model):
     from .style_refs import scene_preset_map
     return choose_style(model, settings.style_name, scene_preset_map(settings), settings.style_blend_name,
                         settings.style_blend, settings.intensity)
-
-
-def model_frames_at(curves: np.ndarray, times: np.ndarray) -> np.ndarray:
-    """Curves at 30 fps sampled (linearly) at arbitrary audio times in seconds: the retiming."""
-    pos = times * channels.FPS
-    src = np.arange(len(curves))
-    return np.stack([np.interp(pos, src, curves[:, i]) for i in range(curves.shape[1])], 1).astype(np.float32)

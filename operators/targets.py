@@ -31,12 +31,14 @@ def find_rig(head: bpy.types.Object) -> bpy.types.Object | None:
     return parent if parent is not None and parent.type == "ARMATURE" else None
 
 
-def find_tongue(rig: bpy.types.Object | None) -> bpy.types.Object | None:
-    """A mesh named like a tongue that the same armature deforms (or parents)."""
+def find_tongue(head: bpy.types.Object, rig: bpy.types.Object | None) -> bpy.types.Object | None:
+    """Another mesh with tongue shape keys that the head's armature deforms (or parents)."""
     if rig is None:
         return None
     for obj in bpy.data.objects:
-        if obj.type == "MESH" and "tongue" in obj.name.lower() and (obj.parent == rig or find_rig(obj) == rig):
+        keys = obj.data.shape_keys if obj.type == "MESH" and obj is not head else None
+        if keys is not None and any(n in keys.key_blocks for n in channels.TONGUE_CHANNELS) \
+                and (obj.parent == rig or find_rig(obj) == rig):
             return obj
     return None
 
@@ -49,7 +51,7 @@ def character_from(settings, context) -> Character:
         raise LookupError(f"No head to animate: {what}. Select the character's head mesh "
                           "(or add one with Add Template Head) and set it in the Voice2Face panel")
     rig = settings.rig or find_rig(head)
-    return Character(head, settings.tongue or find_tongue(rig), rig)
+    return Character(head, settings.tongue or find_tongue(head, rig), rig)
 
 
 def _shape_key_targets(obj: bpy.types.Object | None, names: tuple[str, ...]) -> list[ChannelTarget]:

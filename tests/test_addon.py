@@ -117,7 +117,7 @@ def test_template_head_becomes_the_active_target(scene):
 def test_keys_cover_the_trimmed_strip_at_the_scene_rate_and_match_the_model(scene, fps, fps_base):
     from voice2face.core.audio import load_audio
     from voice2face.core.inference import generate as model_generate
-    from voice2face.operators.lipsync import model_frames_at
+    from voice2face.core.retime import curves_at_times
     from voice2face.weights_io.bundle import cached_bundle
     scene.render.fps, scene.render.fps_base = fps, fps_base
     head = add_head()
@@ -130,7 +130,7 @@ def test_keys_cover_the_trimmed_strip_at_the_scene_rate_and_match_the_model(scen
     times = (frames - strip.frame_start) * fps_base / fps
     model = cached_bundle()
     curves = model_generate(model, load_audio(SAMPLE), model.presets["neutral"])
-    expected = model_frames_at(curves.face, times)
+    expected = curves_at_times(curves.face, times)
     assert np.abs(values - expected).max() < 1e-4
     tongue = keyed(scene.voice2face.tongue.data.shape_keys)
     assert len(tongue) == len(channels.TONGUE_CHANNELS)

@@ -49,13 +49,6 @@ def available_presets(bundle_dir: str = "") -> list[str]:
         return []
 
 
-def preset_latent(bundle_dir: str, name: str) -> np.ndarray:
-    model = cached_bundle(bundle_dir or BUNDLED)
-    if name not in model.presets:
-        raise PresetError(f"Style preset '{name}' is not in the model (it has: {', '.join(sorted(model.presets))})")
-    return model.presets[name]
-
-
 def check_preset(model, preset: Preset, where: str = "") -> None:
     """Refuse a preset made for another model (or with the wrong latent size)."""
     what = where or f"style preset '{preset.name}'"
