@@ -25,7 +25,7 @@ class Utterance:
     face_rig: np.ndarray          # (n_frames, P) rig curves (for silver: degraded, mesh use only)
     tongue_rig: np.ndarray | None  # (n_frames, Pt), None where the utterance has no tongue
     bilabial_times: np.ndarray     # centres (s) of the utterance's /p b m/ segments
-    face: np.ndarray | None = None    # (n_frames, D) normalized face offsets, set by `normalize`
+    face: np.ndarray | None = None    # (n_frames, D) normalized face offsets, set by `load_corpus`
     tongue: np.ndarray | None = None  # (n_frames, Dt) normalized tongue offsets
 
     @property
@@ -77,13 +77,15 @@ def load_corpus(folder: str | Path, limit: int | None = None) -> Corpus:
     stats = features.FeatureStats.fit([u.feats for u in train])
     for u in utts:
         u.feats = stats.apply(u.feats).astype(np.float32)
-    face_scale = float(np.sqrt(np.mean([np.mean(rig.face_offsets(u.face_rig) ** 2) for u in train])))
-    gold = [u for u in train if u.tongue_rig is not None]
-    tongue_scale = float(np.sqrt(np.mean([np.mean(_tongue_offsets(u.tongue_rig) ** 2) for u in gold])))
+    for u in utts:  # offsets in metres first, computed once; normalized in place below
+        u.face = rig.face_offsets(u.face_rig)
+        u.tongue = _tongue_offsets(u.tongue_rig) if u.tongue_rig is not None else None
+    face_scale = float(np.sqrt(np.mean([np.mean(u.face ** 2) for u in train])))
+    tongue_scale = float(np.sqrt(np.mean([np.mean(u.tongue ** 2) for u in train if u.tongue is not None])))
     for u in utts:
-        u.face = (rig.face_offsets(u.face_rig) / face_scale).astype(np.float32)
-        if u.tongue_rig is not None:
-            u.tongue = (_tongue_offsets(u.tongue_rig) / tongue_scale).astype(np.float32)
+        u.face /= face_scale
+        if u.tongue is not None:
+            u.tongue /= tongue_scale
     return Corpus(train, val, [u for u in val if u.speaker in neutral], stats, face_scale, tongue_scale)
 
 
