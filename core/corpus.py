@@ -31,7 +31,7 @@ import tempfile
 import time
 import zlib
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -42,10 +42,13 @@ from . import espeak
 from . import phonemes as ph
 from .channels import FACE_CHANNELS, FPS, TONGUE_CHANNELS
 from .performance import Segment, Style, degrade_silver, frame_loudness, perform
+from .real_clip import RealClip
 
 SR = 16000
 ENGINES = ("festival", "espeak")
-VOICES = ("kal_diphone", "ked_diphone", "cmu_us_slt_arctic_hts")  # festival
+VOICES = ("kal_diphone", "ked_diphone", "cmu_us_slt_arctic_hts")  # festival, English
+# festival voices of other languages: their phone names are SAMPA, mapped like espeak's mnemonics
+FOREIGN_VOICES = {"lp_diphone": "it", "pc_diphone": "it", "suo_fi_lj_diphone": "fi", "hy_fi_mv_diphone": "fi"}
 HTS_VOICES = frozenset({"cmu_us_slt_arctic_hts"})
 SPEAKERS_PER_VOICE = 8
 NEUTRAL_SLOTS = (0, 3, 6)  # per voice: these speakers speak with the neutral style
@@ -53,8 +56,9 @@ VAL_SLOTS = (6, 7)  # per voice: held out (one neutral, one styled)
 # espeak-ng: (voice, speakers); the last slot of each voice is a held-out neutral speaker, and
 # voices with 6 speakers also hold out slot 4 (styled); slot 0 is the voice's default setting
 ESPEAK_VOICES = (("en", 6), ("en-us", 6), ("de", 4), ("es", 4), ("fr", 4), ("nl", 4), ("it", 4), ("pt", 4))
-SILVER_SHARE = 0.2  # share of training utterances degraded to the silver tier
+SILVER_SHARE = 0.1  # share of TTS training utterances degraded to the silver tier (real speech is the rest)
 AUGMENT_SHARE = 0.6  # share of utterances (train and val) with augmented recording conditions
+WARP_SHARE, WARP_RANGE = 0.5, (0.86, 1.16)  # share of utterances with a vocal-tract warp, and its factors
 BATCH = 24  # utterances per synthesis process
 
 # ---------------------------------------------------------------------------- sentences
@@ -137,14 +141,14 @@ def make_sentence(rng: np.random.Generator) -> str:
 # ---------------------------------------------------------------------------- speakers
 @dataclass(frozen=True)
 class Speaker:
-    """One (voice, variant, pitch, rate) setting with its articulation style."""
+    """One (voice, variant, pitch, rate) setting; a neutral speaker always speaks in the neutral
+    Style, the others in a fresh random Style per utterance (`utterance_style`)."""
 
     name: str
     voice: str  # festival voice, or espeak voice name with its variant ("de+m3")
     f0_mean: float  # festival diphone voices
     f0_std: float
     stretch: float  # festival Duration_Stretch / 1 over the HTS "-r" (>1 is slower)
-    style: Style
     neutral: bool
     split: str  # "train" or "val"
     engine: str = "festival"
@@ -157,7 +161,7 @@ class Speaker:
 
 def _festival_speakers(seed: int) -> list[tuple[int, Speaker]]:
     out = []
-    for v, voice in enumerate(VOICES):
+    for v, voice in enumerate(VOICES + tuple(v for v in FOREIGN_VOICES if festival_has(v))):
         for k in range(SPEAKERS_PER_VOICE):
             rng = np.random.default_rng([seed, v, k])
             default = k == 0
@@ -167,14 +171,14 @@ def _festival_speakers(seed: int) -> list[tuple[int, Speaker]]:
             f0_std = 14.0 if default else float(rng.uniform(8, 30))
             stretch = 1.0 if default else float(rng.uniform(0.8, 1.3))
             out.append((k, Speaker(
-                name=f"{voice.split('_')[0] if not hts else voice.split('_')[2]}{k}",
+                name=f"{voice.split('_')[0] if not hts else voice.split('_')[2]}{k}",  # lp3, suo2, slt0
                 voice=voice,
                 f0_mean=0.0 if hts else f0_mean,
                 f0_std=0.0 if hts else f0_std,
                 stretch=stretch,
-                style=Style.neutral() if neutral else Style.random(rng),
                 neutral=neutral,
                 split="val" if k in VAL_SLOTS else "train",
+                lang=FOREIGN_VOICES.get(voice, "en"),
                 semitones=0.0 if default or not hts else float(rng.uniform(-4.0, 3.0)),
             )))
     return out
@@ -194,7 +198,6 @@ def _espeak_speakers(seed: int) -> list[tuple[int, Speaker]]:
                 name=f"espeak_{voice.replace('-', '')}{k}",
                 voice=voice if default else f"{voice}+{variant}",
                 f0_mean=0.0, f0_std=0.0, stretch=1.0,
-                style=Style.neutral() if neutral else Style.random(rng),
                 neutral=neutral,
                 split="val" if k in val else "train",
                 engine="espeak",
@@ -230,6 +233,16 @@ class Job:
     text: str
     silver: bool
     augment: bool = False  # recording-condition augmentation (core/augment.py)
+    warp: float = 1.0  # vocal-tract warp (`voice_warp`): spectrum scaled by it, duration by 1 / it
+
+
+def utterance_style(job: Job) -> Style:
+    """The Style this utterance is performed in. Styled speakers draw a new one for every line, so
+    that style cannot be told from the voice: the audio does not predict it, and the face cVAE
+    must carry it in z (paper 3.1.2, the latent as speech style)."""
+    if job.speaker.neutral:
+        return Style.neutral()
+    return Style.random(np.random.default_rng(zlib.crc32(("style" + job.uid).encode())))
 
 
 def plan(idx: int, speakers: list[Speaker], seed: int, augment_share: float = AUGMENT_SHARE) -> Job:
@@ -239,7 +252,20 @@ def plan(idx: int, speakers: list[Speaker], seed: int, augment_share: float = AU
     text = make_sentence(rng) if sp.lang == "en" else espeak.make_text(sp.lang, rng)
     silver = sp.split == "train" and rng.random() < SILVER_SHARE
     augmented = rng.random() < augment_share
-    return Job(f"{sp.name}-{idx:06d}", sp, text, silver, augmented)
+    warp = float(rng.uniform(*WARP_RANGE)) if rng.random() < WARP_SHARE else 1.0
+    return Job(f"{sp.name}-{idx:06d}", sp, text, silver, augmented, warp)
+
+
+def voice_warp(audio: np.ndarray, segs: list[Segment], factor: float) -> tuple[np.ndarray, list[Segment]]:
+    """The utterance as a speaker with a vocal tract `factor` times shorter would say it: every
+    frequency (pitch and formants) scaled by factor, durations and phone times by 1 / factor.
+    A handful of synthesizers is a handful of vocal tracts; this is the cheap way to more."""
+    if factor == 1.0:
+        return audio, segs
+    import librosa
+    out = librosa.resample(np.asarray(audio, np.float32), orig_sr=SR, target_sr=int(round(SR / factor)))
+    scale = len(out) / len(audio)  # 1 / factor, as the resampler rounded the length
+    return out.astype(np.float32), [(s * scale, e * scale, p) for s, e, p in segs]
 
 
 def _scheme(jobs: list[Job], tmp: Path) -> str:
@@ -265,15 +291,28 @@ def _scheme(jobs: list[Job], tmp: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
-def read_segs(path: Path) -> list[Segment]:
-    """festival `utt.save.segs` (phone END times) -> [(start_s, end_s, phone)]."""
+def festival_has(voice: str) -> bool:
+    """Whether festival's voice folder holds `voice` (the foreign ones are optional packages)."""
+    return any(Path("/usr/share/festival/voices").glob(f"*/{voice}"))
+
+
+def read_segs(path: Path, lang: str = "en") -> list[Segment]:
+    """festival `utt.save.segs` (phone END times) -> [(start_s, end_s, phone)]; a foreign voice's
+    SAMPA names go through espeak's table (an affricate "ts" splits its time in two)."""
     segs: list[Segment] = []
     start = 0.0
-    for line in path.read_text().splitlines():
+    for line in path.read_text(encoding="latin-1").splitlines():
         parts = line.split()
         if len(parts) == 3 and parts[0] != "#":
             end = float(parts[0])
-            segs.append((start, end, ph.normalize(parts[2])))
+            if set(parts[2]) <= {"#"}:  # "#", "##": pauses
+                segs.append((start, end, "pau"))
+            elif lang == "en":
+                segs.append((start, end, ph.normalize(parts[2])))
+            else:
+                phones = espeak.to_phones(parts[2].rstrip("0123456789"), lang)
+                cuts = np.linspace(start, end, len(phones) + 1)
+                segs += [(float(a), float(b), p) for a, b, p in zip(cuts[:-1], cuts[1:], phones)]
             start = end
     return segs
 
@@ -316,7 +355,7 @@ def synthesize_festival(jobs: list[Job], tmp: Path) -> dict[str, tuple[np.ndarra
     """Run one festival process over the jobs; returns the ones that came out: uid -> (16 kHz audio, segments)."""
     tmp.mkdir(parents=True, exist_ok=True)
     script = tmp / "batch.scm"
-    script.write_text(_scheme(jobs, tmp))
+    script.write_text(_scheme(jobs, tmp), encoding="latin-1", errors="replace")  # festival reads bytes as latin-1
     run = subprocess.run(["festival", "-b", str(script)], capture_output=True, text=True, timeout=600)
     out = {}
     for j in jobs:
@@ -327,7 +366,7 @@ def synthesize_festival(jobs: list[Job], tmp: Path) -> dict[str, tuple[np.ndarra
                 _pitch_shift(wav, j.speaker.semitones)
             audio, sr = sf.read(wav, dtype="float32")
             audio = np.pad(audio, (0, max(0, n_orig - len(audio))))[:n_orig]
-            out[j.uid] = ensure_lead(_to_sr(audio, sr), read_segs(segs))
+            out[j.uid] = ensure_lead(_to_sr(audio, sr), read_segs(segs, j.speaker.lang))
     shutil.rmtree(tmp, ignore_errors=True)
     if not out:
         raise RuntimeError(f"festival synthesized none of {len(jobs)} utterances: {run.stderr[-2000:]}")
@@ -407,9 +446,11 @@ def _write_atomic(path: Path, write) -> None:
 
 def write_utterance(utt_dir: Path, job: Job, audio: np.ndarray, segs: list[Segment]) -> dict:
     """Compute the performance and write <uid>.wav then <uid>.npz (the npz marks it done)."""
+    audio, segs = voice_warp(audio, segs, job.warp)
     n = n_frames_for(len(audio))
     sp = job.speaker
-    face, tongue = perform(segs, n, sp.style, frame_loudness(audio, n))  # the clean delivery
+    style = utterance_style(job)
+    face, tongue = perform(segs, n, style, frame_loudness(audio, n))  # the clean delivery
     rng = np.random.default_rng(zlib.crc32(job.uid.encode()))
     if job.silver:
         face, tongue = degrade_silver(face, rng), np.zeros_like(tongue)
@@ -423,9 +464,9 @@ def write_utterance(utt_dir: Path, job: Job, audio: np.ndarray, segs: list[Segme
         phones=np.array([p for _, _, p in segs], dtype=str),
         face=face.astype(np.float32), tongue=tongue.astype(np.float32),
         speaker=np.array(sp.name), quality=np.array("silver" if job.silver else "gold"),
-        has_tongue=np.array(not job.silver), style=np.array(sp.style.to_json()),
+        has_tongue=np.array(not job.silver), style=np.array(style.to_json()),
         text=np.array(job.text), duration_s=np.array(len(audio) / SR),
-        augment=np.array(json.dumps(params, sort_keys=True)), engine=np.array(sp.engine),
+        augment=np.array(json.dumps(params, sort_keys=True)), warp=np.array(job.warp), engine=np.array(sp.engine),
         voice=np.array(sp.voice), lang=np.array(sp.lang),
     )
     _write_atomic(utt_dir / f"{job.uid}.npz", lambda f: np.savez(f, **arrays))
@@ -472,7 +513,7 @@ def write_index(out: Path, speakers: list[Speaker], entries: list[dict], seed: i
         summary=summarize(speakers, entries),
         speakers={s.name: dict(voice=s.voice, engine=s.engine, lang=s.lang, f0_mean=s.f0_mean, f0_std=s.f0_std,
                                stretch=s.stretch, semitones=s.semitones, rate=s.rate, pitch=s.pitch,
-                               prange=s.prange, style=asdict(s.style), neutral=s.neutral, split=s.split)
+                               prange=s.prange, neutral=s.neutral, split=s.split)
                   for s in speakers if s.name in used},
         split=dict(train=[s.name for s in speakers if s.split == "train" and s.name in used],
                    val=[s.name for s in speakers if s.split == "val" and s.name in used],
@@ -485,9 +526,11 @@ def write_index(out: Path, speakers: list[Speaker], entries: list[dict], seed: i
 
 # ---------------------------------------------------------------------------- build
 def build(out: Path, minutes: float, seed: int = 0, jobs: int = 2,
-          engines: tuple[str, ...] | list[str] = ENGINES, augment_share: float = AUGMENT_SHARE) -> dict:
-    """Build (or resume) a corpus of at least `minutes` of audio under `out`; returns the index.
-    The same (seed, engines, augment_share) resume the same utterances."""
+          engines: tuple[str, ...] | list[str] = ENGINES, augment_share: float = AUGMENT_SHARE,
+          real: dict[str, float] | None = None) -> dict:
+    """Build (or resume) a corpus of at least `minutes` of TTS audio under `out`, plus the real
+    speech of `real` ({source: minutes}, silver); returns the index.
+    The same (seed, engines, augment_share, real) resume the same utterances."""
     engines = tuple(engines)
     if "festival" in engines and shutil.which("festival") is None:
         raise RuntimeError("festival is not on PATH")
@@ -548,8 +591,70 @@ def build(out: Path, minutes: float, seed: int = 0, jobs: int = 2,
             left = max(target_s - done_s, 0) * elapsed / new_s if new_s else float("nan")
             print(f"[corpus] {done_s / 60:.1f}/{minutes:.1f} min, {len(entries)} utts, "
                   f"{elapsed:.0f} s elapsed, ~{left:.0f} s left", flush=True)
-    entries.sort(key=lambda e: e["id"])
-    return write_index(out, speakers, entries, seed, engines, augment_share)
+    real_speakers, real_entries = add_real_speech(out, real or {}, seed, augment_share)
+    entries = sorted(entries + real_entries, key=lambda e: e["id"])
+    return write_index(out, speakers + real_speakers, entries, seed, engines, augment_share)
+
+
+# ---------------------------------------------------------------------------- real speech
+REAL_SOURCES = ("queen", "fillets")  # core/queen.py (English), core/fillets.py (Dutch)
+REAL_VAL_SHARE = 0.15  # share of real speakers held out whole
+REAL_NEUTRAL_SHARE = 0.3  # share of real lines performed in the neutral style
+
+
+def real_speaker(source: str, clip: RealClip, seed: int) -> Speaker:
+    """The corpus speaker of a real line; its split is a pure function of the voice's name."""
+    name = f"{source}_{clip.speaker}"
+    held = zlib.crc32(f"{seed}:{name}".encode()) % 1000 < REAL_VAL_SHARE * 1000
+    return Speaker(name=name, voice=clip.speaker, f0_mean=0.0, f0_std=0.0, stretch=1.0, neutral=False,
+                   split="val" if held else "train", engine=source, lang=clip.lang)
+
+
+def real_job(clip: RealClip, speaker: Speaker, augment_share: float) -> Job:
+    """A real line as a corpus job: always silver (automatic labels, mesh only, degraded); its style
+    is drawn per line like a styled TTS speaker's, or neutral for a share of lines."""
+    rng = np.random.default_rng(zlib.crc32(("real" + clip.uid).encode()))
+    neutral = rng.random() < REAL_NEUTRAL_SHARE
+    return Job(clip.uid, replace(speaker, neutral=neutral), clip.text, silver=True,
+               augment=bool(rng.random() < augment_share))
+
+
+def labeller(source: str):
+    """The module that finds and labels a real-speech source's lines (`labelled_clips`)."""
+    import importlib
+    return importlib.import_module(f".{source}", __package__)
+
+
+def add_real_speech(out: Path, minutes: dict[str, float], seed: int, augment_share: float
+                    ) -> tuple[list[Speaker], list[dict]]:
+    """Label (cached under out/labels/SOURCE) and write the real lines of each source."""
+    speakers: dict[str, Speaker] = {}
+    entries: list[dict] = []
+    utt_dir = out / "utt"
+    utt_dir.mkdir(parents=True, exist_ok=True)
+    for source, mins in minutes.items():
+        if source not in REAL_SOURCES:
+            raise ValueError(f"unknown real-speech source {source!r} (choose from {', '.join(REAL_SOURCES)})")
+        clips = labeller(source).labelled_clips(out / "labels" / source, mins, log=lambda m: print(f"[corpus] {m}", flush=True))
+        for clip in clips:
+            sp = speakers.setdefault(clip.speaker, real_speaker(source, clip, seed))
+            job = real_job(clip, sp, augment_share)
+            if (utt_dir / f"{job.uid}.wav").exists() and (utt_dir / f"{job.uid}.npz").exists():
+                entries.append(_entry(job, sf.info(utt_dir / f"{job.uid}.wav").frames))
+            else:
+                entries.append(write_utterance(utt_dir, job, clip.samples, list(clip.segments)))
+        print(f"[corpus] {source}: {len(clips)} real lines, {sum(len(c.samples) for c in clips) / SR / 60:.1f} min, "
+              f"{sum(s.engine == source for s in speakers.values())} speakers", flush=True)
+    return list(speakers.values()), entries
+
+
+def parse_real(spec: str) -> dict[str, float]:
+    """"queen:80,fillets:40" -> {"queen": 80.0, "fillets": 40.0}."""
+    out = {}
+    for part in filter(None, (p.strip() for p in spec.split(","))):
+        source, _, mins = part.partition(":")
+        out[source] = float(mins)
+    return out
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -560,11 +665,13 @@ def main(argv: list[str] | None = None) -> None:
                     help=f"comma-separated, from {','.join(ENGINES)} (flite is held out for testing)")
     ap.add_argument("--augment-share", type=float, default=AUGMENT_SHARE,
                     help="share of utterances with augmented recording conditions (0 = all clean)")
+    ap.add_argument("--real", default="", type=parse_real,
+                    help="real speech (silver) as SOURCE:MINUTES,..., from " + ",".join(REAL_SOURCES))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--jobs", type=int, default=2, help="parallel synthesis processes")
     a = ap.parse_args(argv)
     engines = tuple(e.strip() for e in a.engines.split(",") if e.strip())
-    index = build(a.out, a.minutes, a.seed, a.jobs, engines, a.augment_share)
+    index = build(a.out, a.minutes, a.seed, a.jobs, engines, a.augment_share, a.real)
     print(f"[corpus] done: {len(index['utterances'])} utterances, {index['total_minutes']:.1f} min, "
           f"train {index['split']['train']}, val {index['split']['val']} (neutral {index['split']['val_neutral']})")
     print(json.dumps(index["summary"], indent=1))

@@ -75,6 +75,10 @@ WORDS = {
            "pioggia mano mare madre mela mondo molto fiore fuoco festa fratello vino vento verde vaso acqua "
            "albero casa cane cielo città donna giorno gatto libro luna notte occhio rosso sole tavola tempo "
            "uno due tre quattro cinque e ma con senza per sempre bambola campo lampada sapone").split(),
+    "fi": ("isä äiti vauva pallo poika pappi puu pöytä pieni paljon mies maito meri metsä mökki muna "
+           "vesi vene vihreä valo villa aamu ilta kala kissa koira kirja kuu kylä lumi leipä talo tuli "
+           "tyttö sininen hyvä kaunis yksi kaksi kolme neljä viisi ja mutta kanssa ilman lamppu kuppi "
+           "sammal omena lippu kampa rumpu ampiainen").split(),
     "pt": ("pai mãe bebé boca barco bem bom branco bonito mapa mesa mão muito mulher mundo praia prato pão "
            "peixe pequeno pobre porta povo fogo feliz vaso vinho verde vento água árvore casa cão céu carro "
            "comer dormir escola falar homem jogar livro chuva menino noite olho queijo sol tempo terra um "

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -11,6 +12,9 @@ import torch.nn.functional as F
 from . import features
 from .models import CVAE, GOLD, FaceMesh2Rig
 from .tongue_mesh2rig import TongueMesh2Rig
+
+if TYPE_CHECKING:
+    from .latent import RigCorrection
 
 FRAME_CHUNK = 2048  # frames decoded at once: bounds memory on hour-long audio, same result
 
@@ -28,6 +32,7 @@ class Voice2FaceModel:
     tongue_scale: float
     fingerprint: str     # template head the model was trained on
     presets: dict[str, np.ndarray] = field(default_factory=dict)
+    preset_corrections: dict[str, RigCorrection] = field(default_factory=dict)  # per preset, latent.py
 
     def eval(self) -> "Voice2FaceModel":
         for m in (self.face, self.tongue, self.face_m2r):

@@ -55,11 +55,12 @@ class Style:
 
     @classmethod
     def random(cls, rng: np.random.Generator) -> "Style":
-        """A plausible speaker: moderate variation around neutral."""
+        """A plausible delivery: variation around neutral wide enough to span the bundled styles
+        (`STYLE_PRESETS`), so the latent learns to express each of them."""
         return cls(
-            articulation=float(rng.uniform(0.75, 1.25)),
-            jaw_range=float(rng.uniform(0.7, 1.3)),
-            smile_bias=float(rng.choice([0.0, rng.uniform(0.05, 0.25)])),
+            articulation=float(rng.uniform(0.65, 1.35)),
+            jaw_range=float(rng.uniform(0.6, 1.4)),
+            smile_bias=float(rng.choice([0.0, rng.uniform(0.05, 0.35)])),
             protrusion=float(rng.uniform(0.6, 1.4)),
             asymmetry=float(rng.uniform(-0.15, 0.15)),
             anticipation_s=float(rng.uniform(0.02, 0.06)),
@@ -67,6 +68,14 @@ class Style:
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), sort_keys=True)
+
+
+# the bundled style presets, as the corpus's Styles that the references are performed in
+STYLE_PRESETS = {
+    "articulate": Style(articulation=1.3, jaw_range=1.35, protrusion=1.3),
+    "relaxed": Style(articulation=0.7, jaw_range=0.65, protrusion=0.7),
+    "smiling": Style(smile_bias=0.3),
+}
 
 
 def styled_face_target(phone: str, style: Style) -> np.ndarray:

@@ -1,37 +1,60 @@
-"""One command from nothing to a model bundle: corpus, both cVAEs, both Mesh2Rigs, neutral preset.
+"""One command from nothing to a model bundle: corpus (TTS gold + real silver), both cVAEs, both
+Mesh2Rigs, the neutral preset and the bundled style presets.
 
-    ./dev train --work data/train --minutes 25 --out weights_io/bundled
+    ./dev train --work data/train --out weights_io/bundled
 
 Every stage resumes: the corpus skips finished utterances, each network continues from its last
 checkpoint in --work. Killing the command and running it again continues the run.
+
+Several CPU processes on one machine train the cVAEs and the face Mesh2Rig data-parallel (gloo);
+every rank keeps the per-step batch, so the global batch is N times bigger:
+
+    .venv/bin/torchrun --standalone --nproc_per_node N -m voice2face.core.train_cli --work data/train
+
+Rank 0 builds the corpus, logs, checkpoints, makes the style presets and writes the bundle. The
+tongue Mesh2Rig fit and the neutral preset are deterministic and run identically on every rank.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from dataclasses import asdict
+from datetime import timedelta
 from pathlib import Path
 
 import numpy as np
 import torch
+import torch.distributed as dist
 
 from . import corpus as corpus_builder
-from . import template_head
+from . import style_presets, template_head
 from .channels import FPS
 from .dataset import Corpus, Utterance, load_corpus
 from .inference import Voice2FaceModel
 from .latent import Clip, optimize_latent
 from .models import CVAE, CVAEConfig, FaceMesh2Rig
+from .performance import STYLE_PRESETS
 from .tongue_mesh2rig import TongueMesh2Rig
-from .training import (CVAETrainConfig, Mesh2RigTrainConfig, NormalLoss, fan_triangles, train_cvae,
-                       train_face_mesh2rig)
+from .training import (CVAETrainConfig, LipGapLoss, Mesh2RigTrainConfig, NormalLoss, distributed, fan_triangles,
+                       train_cvae, train_face_mesh2rig)
 
 PRESET_CLIP_FRAMES = 20  # paper 3.1.2: short validation clips of ca. 20 frames
+DEFAULT_REAL = {"queen": 80.0, "fillets": 45.0}  # minutes of real speech (silver) per source
+LIP_WEIGHT = 0.1  # the face cVAE's lip-gap loss against its mesh NLL (the gap's MSE is ~3x the mean)
 
 
 def log(msg: str) -> None:
-    print(time.strftime("%H:%M:%S"), msg, flush=True)
+    if distributed()[0] == 0:
+        print(time.strftime("%H:%M:%S"), msg, flush=True)
+
+
+def face_lip_loss() -> LipGapLoss:
+    """The lip-gap term over the template's lip centre vertices (positions in the active set)."""
+    head = template_head.template_head()
+    slot = {v: i for i, v in enumerate(template_head.active_vertices())}
+    return LipGapLoss(*([slot[v] for v in head.vertex_groups[g]] for g in ("lip_upper_center", "lip_lower_center")))
 
 
 def face_normal_loss(scale: float) -> NormalLoss:
@@ -71,7 +94,7 @@ def train_all(data: Corpus, work: Path, face_cfg: CVAETrainConfig, tongue_cfg: C
     tongue = CVAE(CVAEConfig(out_dim=d_tongue, z_dim=4))
     summary: dict = {}
     hist = train_cvae(face, data.train, "face", face_cfg, work / "face_cvae.pt", face_normal_loss(data.face_scale),
-                      log, "face cVAE")
+                      log, "face cVAE", face_lip_loss())
     summary["face_cvae_loss_last100"] = float(np.mean(hist[-100:])) if hist else None
     hist = train_cvae(tongue, data.train, "tongue", tongue_cfg, work / "tongue_cvae.pt", None, log, "tongue cVAE")
     summary["tongue_cvae_loss_last100"] = float(np.mean(hist[-100:])) if hist else None
@@ -96,28 +119,49 @@ def main(argv: list[str] | None = None) -> None:
     from ..weights_io.bundle import save_bundle
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path("data/train"), help="corpus and checkpoints go here")
-    ap.add_argument("--minutes", type=float, default=25.0, help="minutes of speech in the corpus")
+    ap.add_argument("--minutes", type=float, default=75.0, help="minutes of TTS speech in the corpus")
+    ap.add_argument("--real", type=corpus_builder.parse_real, default=DEFAULT_REAL,
+                    help="real speech (silver) as SOURCE:MINUTES,... (queen: English, fillets: Dutch)")
     ap.add_argument("--out", type=Path, default=None, help="bundle folder to write (default WORK/bundle)")
     ap.add_argument("--face-steps", type=int, default=CVAETrainConfig.steps)
     ap.add_argument("--tongue-steps", type=int, default=2000)
     ap.add_argument("--m2r-steps", type=int, default=Mesh2RigTrainConfig.steps)
     ap.add_argument("--sigma", type=float, default=Mesh2RigTrainConfig.sigma, help="Mesh2Rig input noise")
+    ap.add_argument("--lip-weight", type=float, default=LIP_WEIGHT, help="weight of the face cVAE's lip-gap loss")
+    ap.add_argument("--preset-steps", type=int, default=style_presets.PresetSettings.steps,
+                    help="latent optimization steps of each bundled style preset")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:  # started by torchrun
+        # the other ranks wait in a barrier while rank 0 builds the corpus: longer than gloo's 30 min
+        dist.init_process_group("gloo", timeout=timedelta(hours=12))
+    rank, world = distributed()
     corpus_dir = args.work / "corpus"
-    log(f"corpus: {args.minutes:g} min into {corpus_dir}")
-    corpus_builder.build(corpus_dir, args.minutes, seed=args.seed)
+    log(f"corpus: {args.minutes:g} min of TTS and real speech {args.real} into {corpus_dir}")
+    if rank == 0:
+        corpus_builder.build(corpus_dir, args.minutes, seed=args.seed, real=args.real)
+    if world > 1:
+        dist.barrier()
+    index = json.loads((corpus_dir / "index.json").read_text())
     data = load_corpus(corpus_dir)
     log(f"loaded {len(data.train)} training and {len(data.val)} held-out utterances")
-    face_cfg = CVAETrainConfig(steps=args.face_steps, seed=args.seed)
+    face_cfg = CVAETrainConfig(steps=args.face_steps, seed=args.seed, lip_weight=args.lip_weight)
     tongue_cfg = CVAETrainConfig(steps=args.tongue_steps, seed=args.seed)
     m2r_cfg = Mesh2RigTrainConfig(steps=args.m2r_steps, sigma=args.sigma, seed=args.seed)
     model, summary = train_all(data, args.work / "checkpoints", face_cfg, tongue_cfg, m2r_cfg)
-    summary.update(corpus_minutes=args.minutes, face=asdict(face_cfg), tongue=asdict(tongue_cfg), m2r=asdict(m2r_cfg),
+    summary.update(corpus_minutes=index["total_minutes"], corpus_summary=index["summary"], face=asdict(face_cfg),
+                   tongue=asdict(tongue_cfg), m2r=asdict(m2r_cfg),
                    n_train_utterances=len(data.train), n_val_utterances=len(data.val))
-    out = save_bundle(model, args.out or args.work / "bundle", summary)
-    log(f"bundle written to {out}")
-    print(json.dumps(summary, indent=1))
+    if rank == 0:
+        preset_cfg = style_presets.PresetSettings(steps=args.preset_steps, seed=args.seed)
+        summary["style_presets"] = style_presets.make_presets(model, corpus_dir, index, list(STYLE_PRESETS),
+                                                              preset_cfg, log)
+        summary["style_check"] = style_presets.check(model, corpus_dir, index, list(STYLE_PRESETS), log=log)
+        out = save_bundle(model, args.out or args.work / "bundle", summary)
+        log(f"bundle written to {out}")
+        print(json.dumps(summary, indent=1))
+    if world > 1:
+        dist.destroy_process_group()
 
 
 if __name__ == "__main__":

@@ -10,10 +10,12 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
 
 from .dataset import Utterance
 from .models import CVAE, FaceMesh2Rig
@@ -30,6 +32,7 @@ class CVAETrainConfig:
     lr: float = 1e-3
     kl_weight: float = 0.01     # per nat, against the per-dimension MSE: keeps z to style, not phones
     normal_weight: float = 1.0  # vertex-normal cosine loss (Eq. 6)
+    lip_weight: float = 0.0     # lip-gap loss (`LipGapLoss`); the face cVAE trains with LIP_WEIGHT
     checkpoint_s: float = 120.0
     observation_var: float = 0.5  # fixed variance of the Gaussian likelihood (Eq. 4), normalized units
     seed: int = 0
@@ -96,8 +99,28 @@ class NormalLoss:
         return 1 - (self.normals(pred) * self.normals(target)).sum(2).mean()
 
 
+class LipGapLoss:
+    """MSE of the vector between the upper and lower lip centres (normalized units).
+
+    The per-dimension mesh MSE spreads over 1,400 vertices, of which the few that decide whether
+    the lips meet weigh next to nothing: a 1.5 mm slit at /p b m/ costs the MSE almost nothing
+    but is what a viewer sees first. This term prices the gap itself (supervised, like the MSE).
+    """
+
+    def __init__(self, upper: np.ndarray, lower: np.ndarray):
+        self.upper = torch.from_numpy(np.asarray(upper)).long()  # indices of active vertices
+        self.lower = torch.from_numpy(np.asarray(lower)).long()
+
+    def gap(self, offsets: torch.Tensor) -> torch.Tensor:
+        v = offsets.reshape(*offsets.shape[:-1], -1, 3)
+        return v[..., self.upper, :].mean(-2) - v[..., self.lower, :].mean(-2)
+
+    def __call__(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        return ((self.gap(pred) - self.gap(target)) ** 2).mean()
+
+
 def cvae_losses(model: CVAE, batch: Batch, cfg: CVAETrainConfig, normal_loss: NormalLoss | None,
-                ) -> dict[str, torch.Tensor]:
+                lip_loss: LipGapLoss | None = None) -> dict[str, torch.Tensor]:
     """Eq. 4-7 with temporal latent stability: z_t from frame t decodes frames t, t+1, t+2."""
     u, rows = batch.windows.shape[:2]
     n = rows - 4
@@ -121,12 +144,54 @@ def cvae_losses(model: CVAE, batch: Batch, cfg: CVAETrainConfig, normal_loss: No
         "kl": 0.5 * (mu ** 2 + logvar.exp() - 1 - logvar).sum(1).mean(),
     }
     out["normal"] = normal_loss(pred[:, 0], tgt[:, 0]) if normal_loss is not None else torch.zeros(())
-    out["loss"] = out["nll"] + cfg.kl_weight * out["kl"] + cfg.normal_weight * out["normal"]
+    out["lip"] = lip_loss(pred, tgt) if lip_loss is not None else torch.zeros(())
+    out["loss"] = (out["nll"] + cfg.kl_weight * out["kl"] + cfg.normal_weight * out["normal"]
+                   + cfg.lip_weight * out["lip"])
     return out
 
 
+def distributed() -> tuple[int, int]:
+    """(rank, world size) of this process: (0, 1) unless torchrun started it and the process group is up.
+
+    With several ranks each one trains on its own data stream with the config's per-rank batch, so
+    the global batch is world size times bigger (DDP averages the gradients; the learning rate is
+    kept as it is).
+    """
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def _rank0(log: Log) -> Log:
+    """`log` on rank 0 and silence on the others, which would print the same progress again."""
+    return log if distributed()[0] == 0 else lambda msg: None
+
+
+def _parallel(module: torch.nn.Module) -> torch.nn.Module:
+    """`module` in DistributedDataParallel when there are several ranks (it broadcasts rank 0's weights
+    now and averages the gradients in every backward), else `module` itself."""
+    return DistributedDataParallel(module) if distributed()[1] > 1 else module
+
+
+class _CVAEObjective(torch.nn.Module):
+    """`cvae_losses` as a forward: DDP only averages gradients of work done inside its module's forward,
+    and cvae_losses calls the cVAE's parts, never CVAE.forward."""
+
+    def __init__(self, model: CVAE):
+        super().__init__()
+        self.model = model
+
+    def forward(self, *args: Any) -> dict[str, torch.Tensor]:
+        return cvae_losses(self.model, *args)
+
+
 class Checkpoint:
-    """Model + optimizer + step + RNG state of one stage in a file of our own (weights-only load)."""
+    """Model + optimizer + step + RNG state of one stage in a file of our own (weights-only load).
+
+    With several ranks every rank restores from the same file and calls maybe_save at every step:
+    rank 0's clock decides for all of them, the file holds each rank's RNG state, only rank 0 writes
+    it, and the others wait until it is on disk.
+    """
 
     def __init__(self, path: Path, every_s: float = 120.0):
         self.path, self.every_s, self.last = Path(path), every_s, time.monotonic()
@@ -137,14 +202,30 @@ class Checkpoint:
         state = torch.load(self.path, weights_only=True)
         module.load_state_dict(state["model"])
         opt.load_state_dict(state["opt"])
-        return int(state["step"]), state["rng"]
+        rank, world = distributed()
+        per_rank = state["rng"] if isinstance(state["rng"], list) else [state["rng"]]
+        # resumed with another number of ranks: each rank keeps the stream it was just seeded with
+        return int(state["step"]), per_rank[rank] if len(per_rank) == world else None
 
     def maybe_save(self, module, opt, step: int, rng_state: dict, force: bool = False) -> None:
-        if not force and time.monotonic() - self.last < self.every_s:
+        rank, world = distributed()
+        due = force or time.monotonic() - self.last >= self.every_s
+        if world > 1:
+            flag = torch.tensor(int(due))
+            dist.broadcast(flag, 0)
+            due = bool(flag)
+        if not due:
             return
-        tmp = self.path.with_suffix(".tmp")
-        torch.save({"model": module.state_dict(), "opt": opt.state_dict(), "step": step, "rng": rng_state}, tmp)
-        tmp.replace(self.path)
+        rng: dict | list[dict] = rng_state  # a single process keeps the file format of before
+        if world > 1:
+            rng = [{} for _ in range(world)]
+            dist.all_gather_object(rng, rng_state)
+        if rank == 0:
+            tmp = self.path.with_suffix(".tmp")
+            torch.save({"model": module.state_dict(), "opt": opt.state_dict(), "step": step, "rng": rng}, tmp)
+            tmp.replace(self.path)
+        if world > 1:
+            dist.barrier()
         self.last = time.monotonic()
 
 
@@ -160,9 +241,13 @@ def _set_rng_state(rng: np.random.Generator, state: dict | None) -> None:
 
 def _start_or_resume(module: torch.nn.Module, lr: float, seed: int, ckpt_path: Path, every_s: float
                      ) -> tuple[np.random.Generator, torch.optim.Optimizer, Checkpoint, int]:
-    """Seeded RNGs and Adam, restored from the stage's checkpoint when there is one."""
-    rng = np.random.default_rng(seed)
-    torch.manual_seed(seed)
+    """Seeded RNGs and Adam, restored from the stage's checkpoint when there is one.
+
+    Each rank draws its own stream, seeded seed * world + rank: the seed itself in a single process.
+    """
+    rank, world = distributed()
+    rng = np.random.default_rng(seed * world + rank)
+    torch.manual_seed(seed * world + rank)
     opt = torch.optim.Adam(module.parameters(), lr=lr)
     ckpt = Checkpoint(ckpt_path, every_s)
     start, rng_state = ckpt.restore(module, opt)
@@ -171,18 +256,24 @@ def _start_or_resume(module: torch.nn.Module, lr: float, seed: int, ckpt_path: P
 
 
 def train_cvae(model: CVAE, utts: list[Utterance], target: str, cfg: CVAETrainConfig, ckpt_path: Path,
-               normal_loss: NormalLoss | None = None, log: Log = print, name: str = "cvae") -> list[float]:
-    """Train (or resume) a cVAE on `target` ("face" or "tongue") offsets; returns the loss history."""
+               normal_loss: NormalLoss | None = None, log: Log = print, name: str = "cvae",
+               lip_loss: LipGapLoss | None = None) -> list[float]:
+    """Train (or resume) a cVAE on `target` ("face" or "tongue") offsets; returns the loss history.
+
+    Under torchrun each rank draws cfg.chunks chunks per step (global batch: world size x chunks),
+    rank 0 logs and checkpoints, and the history is this rank's own loss.
+    """
     utts = [u for u in utts if getattr(u, target) is not None]
     rng, opt, ckpt, start = _start_or_resume(model, cfg.lr, cfg.seed, ckpt_path, cfg.checkpoint_s)
-    progress = Progress(name, cfg.steps, start, log)
+    objective = _parallel(_CVAEObjective(model))
+    progress = Progress(name, cfg.steps, start, _rank0(log))
     history: list[float] = []
     model.train()
     for step in range(start, cfg.steps):
         for group in opt.param_groups:  # cosine decay, a pure function of the step so resuming matches
             group["lr"] = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / cfg.steps))
         batch = sample_batch(utts, target, rng, cfg.chunks, cfg.chunk_frames)
-        losses = cvae_losses(model, batch, cfg, normal_loss)
+        losses = objective(batch, cfg, normal_loss, lip_loss)
         opt.zero_grad()
         losses["loss"].backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
@@ -206,16 +297,18 @@ class Mesh2RigTrainConfig:
 
 def train_face_mesh2rig(m2r: FaceMesh2Rig, offsets: np.ndarray, rig_values: np.ndarray,
                         cfg: Mesh2RigTrainConfig, ckpt_path: Path, log: Log = print) -> list[float]:
-    """MSE from noisy normalized offsets (N, D) to rig values (N, P)."""
+    """MSE from noisy normalized offsets (N, D) to rig values (N, P); under torchrun each rank draws
+    cfg.batch rows per step (global batch: world size x batch), as train_cvae does."""
     x, y = torch.from_numpy(offsets), torch.from_numpy(rig_values)
     rng, opt, ckpt, start = _start_or_resume(m2r, cfg.lr, cfg.seed, ckpt_path, cfg.checkpoint_s)
-    progress = Progress(f"face Mesh2Rig σ={cfg.sigma}", cfg.steps, start, log)
+    net = _parallel(m2r)
+    progress = Progress(f"face Mesh2Rig σ={cfg.sigma}", cfg.steps, start, _rank0(log))
     history = []
     m2r.train()
     for step in range(start, cfg.steps):
         idx = torch.from_numpy(rng.integers(0, len(x), cfg.batch))
         xb = x[idx] + cfg.sigma * torch.randn(len(idx), x.shape[1])
-        loss = ((m2r(xb) - y[idx]) ** 2).mean()
+        loss = ((net(xb) - y[idx]) ** 2).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()

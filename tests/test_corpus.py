@@ -288,3 +288,58 @@ def test_speakers_hold_out_a_neutral_speaker_per_engine():
     assert not any("flite" in s.voice for s in speakers)
     with pytest.raises(ValueError):
         corpus.make_speakers(0, ("flite",))
+
+
+# ------------------------------------------------------------------ speaker variety
+def test_voice_warp_scales_spectrum_and_timings():
+    t = np.arange(16000) / 16000
+    tone = np.sin(2 * np.pi * 200 * t).astype(np.float32)
+    segs = [(0.0, 0.5, "pau"), (0.5, 1.0, "aa")]
+    out, moved = corpus.voice_warp(tone, segs, 1.1)
+    assert abs(len(out) - 16000 / 1.1) <= 2
+    peak_hz = np.argmax(np.abs(np.fft.rfft(out))) * 16000 / len(out)
+    assert abs(peak_hz - 220) < 3
+    assert np.allclose([t for s, e, _ in moved for t in (s, e)], [0.0, 0.5 / 1.1, 0.5 / 1.1, 1.0 / 1.1], atol=1e-4)
+    assert moved[-1][1] <= len(out) / 16000
+    assert corpus.voice_warp(tone, segs, 1.0) == (tone, segs)
+
+
+def test_styled_speakers_change_style_every_line_neutral_ones_never():
+    speakers = corpus.make_speakers(0)
+    styled = next(s for s in speakers if not s.neutral)
+    neutral = next(s for s in speakers if s.neutral)
+    jobs = [corpus.Job(f"{styled.name}-{i:06d}", styled, "x", False) for i in range(4)]
+    assert len({corpus.utterance_style(j) for j in jobs}) == 4
+    assert corpus.utterance_style(jobs[0]) == corpus.utterance_style(jobs[0])  # deterministic
+    assert corpus.utterance_style(corpus.Job("n-000001", neutral, "x", False)) == pf.Style.neutral()
+
+
+def test_foreign_festival_phones_map_to_the_phone_set(tmp_path):
+    ph.unknown_phones.clear()
+    segs_file = tmp_path / "it.segs"
+    segs_file.write_text("#\n0.10 100 #\n0.18 100 b\n0.30 100 a1\n0.42 100 ts\n0.50 100 O1\n0.60 100 ##\n",
+                         encoding="latin-1")
+    segs = corpus.read_segs(segs_file, "it")
+    assert [p for _, _, p in segs] == ["pau", "b", "aa", "t", "s", "ao", "pau"]
+    assert segs[3][1] == pytest.approx(0.36) and segs[4] == (pytest.approx(0.36), 0.42, "s")
+    assert not ph.unknown_phones
+
+
+def test_real_speech_lines_are_silver_with_whole_speakers_held_out(tmp_path, monkeypatch):
+    from voice2face.core.real_clip import RealClip
+
+    def fake_clips(cache, minutes, log=print):
+        samples = (0.1 * _speechlike(seconds=1.6)).astype(np.float32)
+        segs = [(0.0, 0.5, "pau"), (0.5, 0.6, "b"), (0.6, 0.8, "aa"), (0.8, 1.6, "pau")]
+        return [RealClip(f"fake-{sp}-{i}", sp, "en", f"fake:{sp}{i}", samples, segs, "ba")
+                for sp in ("ann", "bob", "cy", "dee", "eve", "fay", "gus") for i in range(2)]
+
+    monkeypatch.setattr(corpus, "labeller", lambda source: type("L", (), {"labelled_clips": staticmethod(fake_clips)}))
+    speakers, entries = corpus.add_real_speech(tmp_path, {"queen": 1.0}, 0, 0.5)
+    assert len(entries) == 14 and all(e["quality"] == "silver" and not e["has_tongue"] for e in entries)
+    split = {s.name: s.split for s in speakers}
+    assert {e["split"] for e in entries if e["speaker"] == "queen_ann"} == {split["queen_ann"]}
+    d = np.load(tmp_path / "utt" / "fake-ann-0.npz")
+    assert str(d["quality"]) == "silver" and d["face"].shape[0] == 48
+    again = corpus.add_real_speech(tmp_path, {"queen": 1.0}, 0, 0.5)[1]
+    assert again == entries

@@ -1,5 +1,7 @@
 """cVAE, Mesh2Rig and training: the per-bin inference path, falling loss, resume after a kill."""
+import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -11,8 +13,9 @@ import torch
 from scipy.ndimage import gaussian_filter1d
 
 from voice2face.core import features
+from voice2face.core.channels import FACE_CHANNELS
 from voice2face.core.dataset import Utterance
-from voice2face.core.inference import decode_offsets
+from voice2face.core.inference import decode_offsets, generate
 from voice2face.core.models import CVAE, CVAEConfig, FaceMesh2Rig
 from voice2face.core.tongue_mesh2rig import TongueMesh2Rig
 from voice2face.weights_io.bundle import MANIFEST, TENSORS, BundleError, load_bundle, save_bundle
@@ -160,3 +163,30 @@ def test_bundle_round_trip_gives_identical_curves(tmp_path, tiny_model):
     assert a.face.shape == (30, 23) and a.tongue.shape == (30, 5)
     assert np.array_equal(a.face, b.face) and np.array_equal(a.tongue, b.tongue)
     assert np.array_equal(loaded.presets["neutral"], tiny_model.presets["neutral"])
+
+
+@pytest.mark.skipif(shutil.which("festival") is None, reason="festival is not installed (apt-get install festival)")
+def test_one_command_makes_a_bundle_with_every_preset(tmp_path, monkeypatch):
+    """./dev train end to end at toy size: corpus (TTS + a real-speech source), all four networks,
+    neutral and the bundled style presets, a bundle that loads and generates."""
+    from voice2face.core import corpus, train_cli
+    from voice2face.core.performance import STYLE_PRESETS
+    from voice2face.core.real_clip import RealClip
+    from voice2face.weights_io.bundle import load_bundle
+
+    def fake_clips(cache, minutes, log=print):
+        rng = np.random.default_rng(0)
+        samples = (0.05 * rng.standard_normal(24000) * (np.arange(24000) > 8000)).astype(np.float32)
+        segs = [(0.0, 0.5, "pau"), (0.5, 0.6, "m"), (0.6, 1.0, "aa"), (1.0, 1.5, "pau")]
+        return [RealClip(f"fake-{i}", f"actor{i % 3}", "en", "fake", samples, segs, "ma") for i in range(3)]
+
+    monkeypatch.setattr(corpus, "labeller", lambda source: type("L", (), {"labelled_clips": staticmethod(fake_clips)}))
+    work = tmp_path / "train"
+    train_cli.main(["--work", str(work), "--minutes", "3", "--real", "queen:0.1", "--face-steps", "3",
+                    "--tongue-steps", "3", "--m2r-steps", "3", "--preset-steps", "2"])
+    model = load_bundle(work / "bundle")
+    assert set(model.presets) == {"neutral", *STYLE_PRESETS} and set(model.preset_corrections) == set(STYLE_PRESETS)
+    index = json.loads((work / "corpus" / "index.json").read_text())
+    assert any(u["speaker"].startswith("queen_") and u["quality"] == "silver" for u in index["utterances"])
+    face = generate(model, np.zeros(16000, np.float32), model.presets["smiling"]).face
+    assert face.shape == (30, len(FACE_CHANNELS)) and np.isfinite(face).all()

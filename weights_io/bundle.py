@@ -50,7 +50,7 @@ def save_bundle(model: Voice2FaceModel, folder: str | Path, training: dict | Non
         "tongue_offset_scale": model.tongue_scale,
         "presets": {k: [float(x) for x in v] for k, v in model.presets.items()},
         "preset_corrections": {k: {"gain": [float(x) for x in c.gain], "bias": [float(x) for x in c.bias]}
-                               for k, c in getattr(model, "preset_corrections", {}).items()},
+                               for k, c in model.preset_corrections.items()},
         "training": training or {},
     }
     tmp = folder / (TENSORS + ".tmp")

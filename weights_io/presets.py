@@ -74,7 +74,7 @@ def lookup_preset(model, name: str, scene_presets: Mapping[str, Preset] | None =
         return p
     if name in model.presets:
         return Preset(name, model.presets[name], model_fingerprint(model),
-                      correction=getattr(model, "preset_corrections", {}).get(name))
+                      correction=model.preset_corrections.get(name))
     if name == "neutral":  # a bundle without presets: Generate's old default
         return Preset(name, np.zeros(model.face.cfg.z_dim, np.float32), model_fingerprint(model))
     have = sorted(model.presets) + sorted(scene_presets)
