@@ -255,6 +255,12 @@ def _start_or_resume(module: torch.nn.Module, lr: float, seed: int, ckpt_path: P
     return rng, opt, ckpt, start
 
 
+def _cosine_lr(opt: torch.optim.Optimizer, lr: float, step: int, steps: int) -> None:
+    """Cosine decay from lr to 0, a pure function of the step so that resuming matches."""
+    for group in opt.param_groups:
+        group["lr"] = lr * 0.5 * (1 + math.cos(math.pi * step / steps))
+
+
 def train_cvae(model: CVAE, utts: list[Utterance], target: str, cfg: CVAETrainConfig, ckpt_path: Path,
                normal_loss: NormalLoss | None = None, log: Log = print, name: str = "cvae",
                lip_loss: LipGapLoss | None = None) -> list[float]:
@@ -270,8 +276,7 @@ def train_cvae(model: CVAE, utts: list[Utterance], target: str, cfg: CVAETrainCo
     history: list[float] = []
     model.train()
     for step in range(start, cfg.steps):
-        for group in opt.param_groups:  # cosine decay, a pure function of the step so resuming matches
-            group["lr"] = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / cfg.steps))
+        _cosine_lr(opt, cfg.lr, step, cfg.steps)
         batch = sample_batch(utts, target, rng, cfg.chunks, cfg.chunk_frames)
         losses = objective(batch, cfg, normal_loss, lip_loss)
         opt.zero_grad()
@@ -306,6 +311,7 @@ def train_face_mesh2rig(m2r: FaceMesh2Rig, offsets: np.ndarray, rig_values: np.n
     history = []
     m2r.train()
     for step in range(start, cfg.steps):
+        _cosine_lr(opt, cfg.lr, step, cfg.steps)  # a decayed end: without it the last weights are noisy
         idx = torch.from_numpy(rng.integers(0, len(x), cfg.batch))
         xb = x[idx] + cfg.sigma * torch.randn(len(idx), x.shape[1])
         loss = ((net(xb) - y[idx]) ** 2).mean()
