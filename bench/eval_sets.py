@@ -45,6 +45,7 @@ except ImportError:
 
 from voice2face.core import audio, features, performance  # noqa: E402
 from voice2face.core import phonemes as ph  # noqa: E402
+from voice2face.core.pocketsphinx_align import ALIGN_SILPROB, align_pocketsphinx  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CACHE = ROOT / "data" / "eval"
@@ -259,64 +260,6 @@ def read_clip(path: Path) -> np.ndarray:
         pcm = np.fromfile(path, dtype="<i2").astype(np.float32) / 32768.0
         return audio.from_samples(pcm, SR, source=str(path))
     return audio.load_audio(path)
-
-
-def _ps_decode(decoder, pcm: bytes) -> None:
-    decoder.start_utt()
-    decoder.process_raw(pcm, no_search=False, full_utt=True)
-    decoder.end_utt()
-
-
-ALIGN_SILPROB = 1.0  # pocketsphinx's optional-silence prior between words (its default 0.005 misses
-                     # most commas' pauses: 3 of 9 on flite clips, against 9 of 9 and none spurious at 1.0)
-
-
-def align_pocketsphinx(samples: np.ndarray, text: str, silprob: float = ALIGN_SILPROB) -> tuple[list[Segment], list[Segment]]:
-    """Force-align `text` (lower-case words in the CMU dictionary) to 16 kHz speech.
-
-    Returns (phones, words) as (start_s, end_s, name); phones in the project's names (SIL -> pau),
-    words with pocketsphinx's pronunciation-variant suffix "(2)" dropped and "<sil>" for pauses.
-    Gaps the aligner leaves (none in practice) and the audio before/after are filled with pau, and
-    neighbouring pauses merged.
-    """
-    from pocketsphinx import Decoder
-
-    pcm = (np.clip(samples, -1, 1) * 32767).astype("<i2").tobytes()
-    decoder = Decoder(lm=None, bestpath=False, loglevel="FATAL", samprate=SR, silprob=silprob)
-    decoder.set_align_text(text)
-    _ps_decode(decoder, pcm)        # first pass: word segmentation
-    decoder.set_alignment()
-    _ps_decode(decoder, pcm)        # second pass: phone and state durations
-    alignment = decoder.get_alignment()
-    if alignment is None:
-        raise RuntimeError(f"pocketsphinx could not align {text!r}")
-    frame_s = 1.0 / 100  # pocketsphinx's default 100 frames per second
-    phones, words = [], []
-    for w in alignment:
-        name = re.sub(r"\(\d+\)$", "", w.name)
-        words.append((w.start * frame_s, (w.start + w.duration) * frame_s, name))
-        for p in w:
-            phones.append((p.start * frame_s, (p.start + p.duration) * frame_s, ph.normalize(p.name)))
-    dur = len(samples) / SR
-    filled: list[Segment] = []
-    t = 0.0
-
-    def put(s: float, e: float, p: str) -> None:
-        if filled and p == "pau" and filled[-1][2] == "pau":  # one pause, however many <sil> words
-            filled[-1] = (filled[-1][0], e, "pau")
-        else:
-            filled.append((s, e, p))
-
-    for s, e, p in phones:
-        s, e = min(s, dur), min(e, dur)
-        if s > t + 1e-9:
-            put(t, s, "pau")
-        if e > s:
-            put(s, e, p)
-        t = max(t, e)
-    if t < dur - 1e-9:
-        put(t, dur, "pau")
-    return filled, words
 
 
 def _build_real(folder: Path) -> list[dict]:

@@ -19,4 +19,4 @@ class RealClip:
     source: str     # where it came from ("queen:ANDSON.SB")
     samples: np.ndarray
     segments: list[Segment]
-    text: str = ""  # transcript or recognizer hypothesis
+    text: str = ""  # the words it says (subtitle or script)
