@@ -471,3 +471,89 @@ def test_rig_correction_fit_recovers_gain_and_offset():
     assert np.abs(c.apply(gen) - target)[:, :2].max() < 0.05
     mid = latent.blend_corrections(c, None, 0.5, 3)
     assert np.allclose(mid.bias, c.bias / 2) and np.allclose(mid.gain, (c.gain + 1) / 2)
+
+
+class _FakeWindowManager:
+    """The window manager calls of the modal path, recorded (headless Blender has no window)."""
+
+    def __init__(self):
+        self.calls = []
+
+    def event_timer_add(self, step, window=None):
+        self.calls.append("timer_add")
+        return "timer"
+
+    def event_timer_remove(self, timer):
+        self.calls.append("timer_remove")
+
+    def modal_handler_add(self, op):
+        self.calls.append("modal_handler_add")
+
+    def progress_begin(self, lo, hi):
+        self.calls.append(("progress_begin", hi))
+
+    def progress_update(self, value):
+        self.calls.append(("progress", value))
+
+    def progress_end(self):
+        self.calls.append("progress_end")
+
+
+def _modal_run(head, steps, events):
+    """Drive Optimize Style's UI path (invoke, then modal per event) as Blender's event loop would:
+    the operator's own methods on a stand-in instance, with a window manager that records."""
+    from types import SimpleNamespace
+
+    from voice2face.operators.style import VOICE2FACE_OT_optimize_style as Op
+    wm, status = _FakeWindowManager(), []
+
+    class Context:  # the real context, with the window-only parts a UI would have
+        window, window_manager, screen = object(), wm, SimpleNamespace(areas=[])
+        workspace = SimpleNamespace(status_text_set=status.append)
+
+        def __getattr__(self, name):
+            return getattr(bpy.context, name)
+
+    class Driver:
+        name, _timer, _optimizer = "modal_style", None, None
+        reports = []
+        _prepare, _finish, _end_modal, modal, invoke = Op._prepare, Op._finish, Op._end_modal, Op.modal, Op.invoke
+        _log = staticmethod(Op._log)
+
+        def report(self, kind, msg):
+            self.reports.append((kind, msg))
+
+    op, ctx = Driver(), Context()
+    op.steps = steps
+    background = bpy.app.background
+    with _ctx(head):
+        from unittest import mock
+        with mock.patch.object(bpy, "app", SimpleNamespace(background=False)):
+            results = [op.invoke(ctx, SimpleNamespace(type="LEFTMOUSE"))]
+        assert background  # only the operator's check was faked
+        for kind in events:
+            results.append(op.modal(ctx, SimpleNamespace(type=kind)))
+            if results[-1] != {"RUNNING_MODAL"} and results[-1] != {"PASS_THROUGH"}:
+                break
+    return results, wm.calls, status, op
+
+
+def test_optimize_style_in_the_ui_shows_progress_and_esc_cancels_without_a_preset(scene, wavs):
+    head = add_head()
+    generate_line(head, scene, wavs[0], "refs")
+    scene.frame_current = 10
+    with _ctx(head):
+        bpy.ops.voice2face.add_reference()
+    s = scene.voice2face
+    before = state()
+    results, calls, status, op = _modal_run(head, 400, ["TIMER", "MOUSEMOVE", "TIMER", "ESC"])
+    assert results[0] == {"RUNNING_MODAL"} and results[2] == {"PASS_THROUGH"} and results[-1] == {"CANCELLED"}
+    progress = [c[1] for c in calls if isinstance(c, tuple) and c[0] == "progress"]
+    assert len(progress) == 2 and 0 < progress[0] < progress[1] < 400  # two ticks, each a few steps
+    assert any("Esc to cancel" in (t or "") for t in status) and status[-1] is None  # status bar cleared
+    assert calls[-2:] == ["timer_remove", "progress_end"] and s.optimize_progress == -1.0
+    assert "modal_style" not in s.scene_presets and state() == before  # no preset, nothing changed
+    assert op.reports[-1][0] == {"WARNING"} and "cancelled" in op.reports[-1][1]
+    results, calls, status, op = _modal_run(head, 30, ["TIMER"] * 200)
+    assert results[-1] == {"FINISHED"} and "modal_style" in s.scene_presets  # run to the end: saved
+    assert [c for c in calls if c == "timer_remove"] == ["timer_remove"]
