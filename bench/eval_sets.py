@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import os
 import re
 import shutil
 import subprocess
@@ -45,6 +44,7 @@ except ImportError:
 
 from voice2face.core import audio, features, performance  # noqa: E402
 from voice2face.core import phonemes as ph  # noqa: E402
+from voice2face.core.files import write_atomic  # noqa: E402
 from voice2face.core.pocketsphinx_align import ALIGN_SILPROB, align_pocketsphinx  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -290,14 +290,13 @@ def _version(name: str) -> str:
 
 def _save(folder: Path, it: EvalItem) -> dict:
     path = folder / f"{it.id}.npz"
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, samples=it.samples.astype(np.float32),
+    write_atomic(path, lambda f: np.savez(
+             f, samples=it.samples.astype(np.float32),
              ph_start=np.array([s for s, _, _ in it.phones]), ph_end=np.array([e for _, e, _ in it.phones]),
              ph_name=np.array([p for _, _, p in it.phones], dtype=str),
              w_start=np.array([s for s, _, _ in it.words], np.float64),
              w_end=np.array([e for _, e, _ in it.words], np.float64),
-             w_name=np.array([w for _, _, w in it.words], dtype=str))
-    os.replace(tmp, path)
+             w_name=np.array([w for _, _, w in it.words], dtype=str)))
     return dict(id=it.id, set=it.set, speaker=it.speaker, text=it.text, timing=it.timing,
                 duration_s=round(it.duration_s, 4))
 
@@ -326,9 +325,7 @@ def build(name: str, cache: Path = CACHE, jobs: int = 2, force: bool = False) ->
         shutil.rmtree(folder)
     folder.mkdir(parents=True)
     entries = _build_tts(folder, jobs) if name == "tts" else _build_real(folder)
-    tmp = index.with_name("index.json.tmp")
-    tmp.write_text(json.dumps({"version": _version(name), "items": entries}, indent=1))
-    os.replace(tmp, index)
+    write_atomic(index, json.dumps({"version": _version(name), "items": entries}, indent=1).encode())
     return folder
 
 

@@ -36,6 +36,8 @@ from urllib.parse import quote
 
 import numpy as np
 
+from .files import write_atomic
+
 FORMAT = "voice2face-curves"
 VERSION = 1
 DECIMALS = 6
@@ -225,9 +227,7 @@ def write_curves(path: Path, doc: dict) -> bytes:
     """Write atomically (temp file + rename); returns the bytes written."""
     data = dumps_curves(doc)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    write_atomic(path, data)
     return data
 
 

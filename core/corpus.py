@@ -39,6 +39,7 @@ import soundfile as sf
 
 from . import augment as aug
 from . import espeak
+from .files import write_atomic
 from . import phonemes as ph
 from .channels import FACE_CHANNELS, FPS, TONGUE_CHANNELS
 from .performance import Segment, Style, degrade_silver, frame_loudness, perform
@@ -437,13 +438,6 @@ def n_frames_for(n_samples: int) -> int:
     return max(1, -(-n_samples * int(FPS) // SR))
 
 
-def _write_atomic(path: Path, write) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        write(f)
-    os.replace(tmp, path)
-
-
 def write_utterance(utt_dir: Path, job: Job, audio: np.ndarray, segs: list[Segment]) -> dict:
     """Compute the performance and write <uid>.wav then <uid>.npz (the npz marks it done)."""
     audio, segs = voice_warp(audio, segs, job.warp)
@@ -457,7 +451,7 @@ def write_utterance(utt_dir: Path, job: Job, audio: np.ndarray, segs: list[Segme
     params: dict = {}
     if job.augment:
         audio, params = aug.augment(audio, SR, [zlib.crc32(job.uid.encode()), 2])
-    _write_atomic(utt_dir / f"{job.uid}.wav", lambda f: sf.write(f, audio, SR, format="WAV", subtype="PCM_16"))
+    write_atomic(utt_dir / f"{job.uid}.wav", lambda f: sf.write(f, audio, SR, format="WAV", subtype="PCM_16"))
     arrays = dict(
         phones_start=np.array([s for s, _, _ in segs], np.float64),
         phones_end=np.array([e for _, e, _ in segs], np.float64),
@@ -469,7 +463,7 @@ def write_utterance(utt_dir: Path, job: Job, audio: np.ndarray, segs: list[Segme
         augment=np.array(json.dumps(params, sort_keys=True)), warp=np.array(job.warp), engine=np.array(sp.engine),
         voice=np.array(sp.voice), lang=np.array(sp.lang),
     )
-    _write_atomic(utt_dir / f"{job.uid}.npz", lambda f: np.savez(f, **arrays))
+    write_atomic(utt_dir / f"{job.uid}.npz", lambda f: np.savez(f, **arrays))
     return _entry(job, len(audio))
 
 
@@ -520,7 +514,7 @@ def write_index(out: Path, speakers: list[Speaker], entries: list[dict], seed: i
                    val_neutral=[s.name for s in speakers if s.split == "val" and s.neutral and s.name in used]),
         utterances=entries,
     )
-    _write_atomic(out / "index.json", lambda f: f.write(json.dumps(index, indent=1).encode()))
+    write_atomic(out / "index.json", lambda f: f.write(json.dumps(index, indent=1).encode()))
     return index
 
 

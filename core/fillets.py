@@ -52,6 +52,7 @@ import soundfile as sf
 
 from . import audio, corpus
 from . import augment as aug
+from .files import write_atomic
 from .performance import Style
 from .real_clip import RealClip, Segment
 
@@ -261,7 +262,7 @@ def _cached(cache: Path, line: Line) -> dict | None:
 
 def _store(cache: Path, uid: str, doc: dict) -> dict:
     doc = {"labeller": LABELLER, **doc}
-    corpus._write_atomic(cache / f"{uid}.json", lambda f: f.write(json.dumps(doc).encode()))
+    write_atomic(cache / f"{uid}.json", json.dumps(doc).encode())
     return doc
 
 

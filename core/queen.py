@@ -53,6 +53,7 @@ from pathlib import Path
 import numpy as np
 
 from . import audio
+from .files import write_atomic
 from .pocketsphinx_align import ALIGN_SILPROB, align_pocketsphinx, cmu_dictionary
 from .real_clip import RealClip
 
@@ -308,9 +309,7 @@ def _cached_label(cache: Path, name: str, samples: np.ndarray, said: str) -> tup
     t = time.process_time()
     doc = {"labeller": LABELLER, "said": said, **_label(samples, said)}
     cpu = time.process_time() - t
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(doc))
-    os.replace(tmp, path)
+    write_atomic(path, json.dumps(doc).encode())
     return doc, cpu
 
 

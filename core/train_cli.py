@@ -42,6 +42,7 @@ from .training import (CVAETrainConfig, LipGapLoss, Mesh2RigTrainConfig, NormalL
 
 PRESET_CLIP_FRAMES = 20  # paper 3.1.2: short validation clips of ca. 20 frames
 DEFAULT_REAL = {"queen": 80.0, "fillets": 45.0}  # minutes of real speech (silver) per source
+FACE_STEPS = 12000  # the bundled model's: ~50 min at 4 steps/s on one core
 LIP_WEIGHT = 0.1  # the face cVAE's lip-gap loss against its mesh NLL (the gap's MSE is ~3x the mean)
 
 
@@ -123,7 +124,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--real", type=corpus_builder.parse_real, default=DEFAULT_REAL,
                     help="real speech (silver) as SOURCE:MINUTES,... (queen: English, fillets: Dutch)")
     ap.add_argument("--out", type=Path, default=None, help="bundle folder to write (default WORK/bundle)")
-    ap.add_argument("--face-steps", type=int, default=CVAETrainConfig.steps)
+    ap.add_argument("--face-steps", type=int, default=FACE_STEPS)
     ap.add_argument("--tongue-steps", type=int, default=2000)
     ap.add_argument("--m2r-steps", type=int, default=Mesh2RigTrainConfig.steps)
     ap.add_argument("--sigma", type=float, default=Mesh2RigTrainConfig.sigma, help="Mesh2Rig input noise")

@@ -23,7 +23,7 @@ import numpy as np
 import soundfile as sf
 
 ROOT = Path(__file__).resolve().parents[1]
-CORPORA = (ROOT / "data" / "train_v2" / "corpus", ROOT / "data" / "corpus_v2")
+CORPUS = ROOT / "data" / "train" / "corpus"  # where ./dev train puts it
 
 
 def main(argv: list[str]) -> int:
@@ -31,7 +31,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--seconds", type=float, default=20.0, help="seconds of reference lines")
     ap.add_argument("--smile", type=float, default=0.3, help="added to the smile curves of the references")
     ap.add_argument("--steps", type=int, default=120)
-    ap.add_argument("--corpus", type=Path, default=next((c for c in CORPORA if (c / "index.json").exists()), None))
+    ap.add_argument("--corpus", type=Path, default=CORPUS if (CORPUS / "index.json").exists() else None)
     args = ap.parse_args(argv)
     os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="v2f-style-blender-"))
     import torch
