@@ -121,7 +121,14 @@ class LipGapLoss:
 
 def cvae_losses(model: CVAE, batch: Batch, cfg: CVAETrainConfig, normal_loss: NormalLoss | None,
                 lip_loss: LipGapLoss | None = None) -> dict[str, torch.Tensor]:
-    """Eq. 4-7 with temporal latent stability: z_t from frame t decodes frames t, t+1, t+2."""
+    """Eq. 4-7, with one z per chunk: the per-frame posteriors (each from frame t's pose and audio
+    context) averaged over the chunk, as a style preset's z is held over a whole line.
+
+    With a z per frame (the paper's temporal latent stability, z_t decoding frames t..t+2) the
+    latent learned to carry the frame's pose: decoding with the posterior had 7x less MSE than with
+    z = 0, and the /p b m/ seals were in z, not in the audio path, so at inference (z a constant)
+    the lips stayed 5 mm apart. A chunk-wide z cannot time a closure; it can hold the style.
+    """
     u, rows = batch.windows.shape[:2]
     n = rows - 4
     codes = model.freq(batch.feats)
@@ -129,9 +136,9 @@ def cvae_losses(model: CVAE, batch: Batch, cfg: CVAETrainConfig, normal_loss: No
     enc = model.enc_time(w.flatten(0, 1)).reshape(u, rows, -1)
     enc_ctx = enc.unfold(1, 3, 1)[:, :n].permute(0, 1, 3, 2).flatten(0, 1)  # (U*L, 3, T)
     pose = batch.targets[:, :n].flatten(0, 1)
-    mu, logvar = model.encode_codes(enc_ctx, pose)
+    mu, logvar = (x.reshape(u, n, -1).mean(1) for x in model.encode_codes(enc_ctx, pose))  # (U, Z)
     z = mu + torch.randn_like(mu) * (0.5 * logvar).exp()
-    cond = model.condition(z, batch.quality.repeat_interleave(n))
+    cond = model.condition(z.repeat_interleave(n, 0), batch.quality.repeat_interleave(n))
     w5 = w.unfold(1, 5, 1)[:, :n].permute(0, 1, 4, 2, 3).flatten(0, 2)      # (U*L*5, bins, C)
     dec = model.dec_time(w5, cond.repeat_interleave(5, 0)).reshape(u * n, 5, -1)
     ctx = torch.stack([dec[:, j:j + 3] for j in range(3)], 1).flatten(0, 1)  # (U*L*3, 3, T)
