@@ -129,6 +129,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--m2r-steps", type=int, default=Mesh2RigTrainConfig.steps)
     ap.add_argument("--sigma", type=float, default=Mesh2RigTrainConfig.sigma, help="Mesh2Rig input noise")
     ap.add_argument("--lip-weight", type=float, default=LIP_WEIGHT, help="weight of the face cVAE's lip-gap loss")
+    ap.add_argument("--gold-share", type=float, default=None,
+                    help="share of gold frames in the face cVAE's batches (default: as the corpus has them)")
     ap.add_argument("--preset-steps", type=int, default=style_presets.PresetSettings.steps,
                     help="latent optimization steps of each bundled style preset")
     ap.add_argument("--seed", type=int, default=0)
@@ -146,7 +148,8 @@ def main(argv: list[str] | None = None) -> None:
     index = json.loads((corpus_dir / "index.json").read_text())
     data = load_corpus(corpus_dir)
     log(f"loaded {len(data.train)} training and {len(data.val)} held-out utterances")
-    face_cfg = CVAETrainConfig(steps=args.face_steps, seed=args.seed, lip_weight=args.lip_weight)
+    face_cfg = CVAETrainConfig(steps=args.face_steps, seed=args.seed, lip_weight=args.lip_weight,
+                               gold_share=args.gold_share)
     tongue_cfg = CVAETrainConfig(steps=args.tongue_steps, seed=args.seed)
     m2r_cfg = Mesh2RigTrainConfig(steps=args.m2r_steps, sigma=args.sigma, seed=args.seed)
     model, summary = train_all(data, args.work / "checkpoints", face_cfg, tongue_cfg, m2r_cfg)

@@ -18,7 +18,7 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 
 from .dataset import Utterance
-from .models import CVAE, FaceMesh2Rig
+from .models import CVAE, GOLD, FaceMesh2Rig
 from .progress import Progress
 
 Log = Callable[[str], None]
@@ -33,6 +33,7 @@ class CVAETrainConfig:
     kl_weight: float = 0.01     # per nat, against the per-dimension MSE: keeps z to style, not phones
     normal_weight: float = 1.0  # vertex-normal cosine loss (Eq. 6)
     lip_weight: float = 0.0     # lip-gap loss (`LipGapLoss`); the face cVAE trains with LIP_WEIGHT
+    gold_share: float | None = None  # share of gold frames per batch (None: as the corpus has them)
     checkpoint_s: float = 120.0
     observation_var: float = 0.5  # fixed variance of the Gaussian likelihood (Eq. 4), normalized units
     seed: int = 0
@@ -46,10 +47,18 @@ class Batch:
     quality: torch.Tensor  # (U,)
 
 
-def sample_batch(utts: list[Utterance], target: str, rng: np.random.Generator, chunks: int, frames: int) -> Batch:
-    """Random chunks of consecutive frames, utterances drawn in proportion to their length."""
+def sample_batch(utts: list[Utterance], target: str, rng: np.random.Generator, chunks: int, frames: int,
+                 gold_share: float | None = None) -> Batch:
+    """Random chunks of consecutive frames, utterances drawn in proportion to their length; with
+    gold_share, that share of the frames drawn from gold utterances (the rest from silver) however
+    the corpus divides its minutes."""
     usable = [u for u in utts if u.n_frames >= frames + 2]
     weights = np.array([u.n_frames for u in usable], np.float64)
+    if gold_share is not None:
+        gold = np.array([u.quality == GOLD for u in usable])
+        if gold.all() or not gold.any():
+            raise ValueError("gold_share needs both gold and silver utterances")
+        weights = np.where(gold, gold_share / weights[gold].sum(), (1 - gold_share) / weights[~gold].sum()) * weights
     picks = rng.choice(len(usable), size=chunks, p=weights / weights.sum())
     feats, wins, tgts, qual = [], [], [], []
     for i in picks:
@@ -284,7 +293,7 @@ def train_cvae(model: CVAE, utts: list[Utterance], target: str, cfg: CVAETrainCo
     model.train()
     for step in range(start, cfg.steps):
         _cosine_lr(opt, cfg.lr, step, cfg.steps)
-        batch = sample_batch(utts, target, rng, cfg.chunks, cfg.chunk_frames)
+        batch = sample_batch(utts, target, rng, cfg.chunks, cfg.chunk_frames, cfg.gold_share)
         losses = objective(batch, cfg, normal_loss, lip_loss)
         opt.zero_grad()
         losses["loss"].backward()

@@ -190,3 +190,18 @@ def test_one_command_makes_a_bundle_with_every_preset(tmp_path, monkeypatch):
     assert any(u["speaker"].startswith("queen_") and u["quality"] == "silver" for u in index["utterances"])
     face = generate(model, np.zeros(16000, np.float32), model.presets["smiling"]).face
     assert face.shape == (30, len(FACE_CHANNELS)) and np.isfinite(face).all()
+
+
+def test_gold_share_sets_the_tiers_share_of_each_batch():
+    from dataclasses import replace
+
+    from voice2face.core.training import sample_batch
+    utts = synthetic_utterances(6)
+    utts = [replace(u, quality=int(i >= 1)) for i, u in enumerate(utts)]  # one gold line, five silver
+    rng = np.random.default_rng(0)
+    natural = np.mean([float((sample_batch(utts, "face", rng, 8, 16).quality == 0).float().mean()) for _ in range(200)])
+    balanced = np.mean([float((sample_batch(utts, "face", rng, 8, 16, 0.7).quality == 0).float().mean())
+                        for _ in range(200)])
+    assert natural < 0.25 and abs(balanced - 0.7) < 0.05
+    with pytest.raises(ValueError, match="both gold and silver"):
+        sample_batch(utts[1:], "face", rng, 8, 16, 0.7)
