@@ -1,23 +1,29 @@
-"""The procedural performance corpus: TTS speech with exact phone timings -> rig curves.
+"""The procedural performance corpus: speech with phone timings -> rig curves.
 
     python -m voice2face.core.corpus --out DIR --minutes M [--engines festival,espeak]
-                                     [--augment-share 0.6] [--seed S] [--jobs 2]
+                                     [--real queen:80,fillets:45] [--augment-share 0.6] [--seed S] [--jobs 2]
 
-Engines (flite is never used: its voices are the held-out test set):
-- festival: kal_diphone, ked_diphone (pitch via int_lr_params, rate via Duration_Stretch) and the
-  female cmu_us_slt_arctic_hts (rate via the HTS engine's "-r", pitch by a sox pitch shift), exact
-  phone end times from `utt.save.segs`; one festival process per batch of utterances.
+TTS engines (gold; flite is never used: its voices are the held-out test set):
+- festival: kal_diphone, ked_diphone (pitch via int_lr_params, rate via Duration_Stretch), the
+  female cmu_us_slt_arctic_hts (rate via the HTS engine's "-r", pitch by a sox pitch shift), and
+  where installed the Italian lp/pc and Finnish suo/hy diphone voices (SAMPA phones mapped through
+  espeak's table); exact phone end times from `utt.save.segs`; one festival process per batch.
 - espeak: espeak-ng through libespeak-ng's C API (core/espeak.py) in English, German, Spanish,
   French, Dutch, Italian and Portuguese with voice variants, rate, pitch and pitch range; exact
   phone starts from its phoneme events, stop closures moved onto the stops, padded with silence.
+Real speech (`--real`, always silver: automatic labels, mesh only, degraded): core/queen.py
+(acted English, subtitles force-aligned) and core/fillets.py (acted Dutch, DTW to espeak).
 
 English sentences come from a small vocabulary rich in lip and tongue consonants, other languages
-from small word lists. The performance (`performance.perform`, a per-speaker Style, the clean
-audio's loudness) is computed from the clean audio; then a share of utterances gets recording
-conditions (`augment.augment`: EQ, band-limit, reverb, noise, gain; timings unchanged), and that
-is the wav written (the npz's `augment` holds its parameters as json, "{}" when clean). A speaker
-is a (voice, variant, pitch, rate) setting. Whole speakers are held out for validation.
-Resumable: finished utterances (wav + npz) are skipped; files are written atomically.
+from small word lists. Half the TTS lines get a vocal-tract warp (`voice_warp`: resampled, phone
+times scaled with it). The performance (`performance.perform` in the line's Style: neutral
+speakers always neutral, the others a fresh Style per line; the clean audio's loudness) is
+computed from the clean audio; then a share of utterances gets recording conditions
+(`augment.augment`: EQ, band-limit, reverb, noise, gain; timings unchanged), and that is the wav
+written (the npz's `augment` holds its parameters as json, "{}" when clean). A TTS speaker is a
+(voice, variant, pitch, rate) setting, a real one an actor or character. Whole speakers are held
+out for validation. Resumable: finished utterances (wav + npz) are skipped; files are written
+atomically.
 """
 from __future__ import annotations
 
