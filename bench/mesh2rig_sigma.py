@@ -47,8 +47,7 @@ import eval_sets  # noqa: E402,F401  (makes `voice2face` importable)
 
 import torch  # noqa: E402
 
-from voice2face.core import channels, rig, template_head  # noqa: E402
-from voice2face.core.metrics import frame_labels  # noqa: E402
+from voice2face.core import channels, metrics, rig  # noqa: E402
 from voice2face.core.models import FaceMesh2Rig  # noqa: E402
 from voice2face.core.training import Mesh2RigTrainConfig, train_face_mesh2rig  # noqa: E402
 
@@ -81,27 +80,6 @@ class Row:
     scores: dict[str, list[Scores]] = field(default_factory=dict)  # set name -> one per seed
 
 
-def _lip_slots() -> tuple[np.ndarray, np.ndarray]:
-    """Positions of the lip-centre vertex groups within the active vertices."""
-    head, act = template_head.template_head(), template_head.active_vertices()
-    slots = []
-    for g in ("lip_upper_center", "lip_lower_center"):
-        idx = head.vertex_groups[g]
-        pos = np.searchsorted(act, idx)
-        if not np.array_equal(act[np.minimum(pos, len(act) - 1)], idx):
-            raise RuntimeError(f"vertex group {g} is not among the moving vertices")
-        slots.append(pos)
-    return slots[0], slots[1]
-
-
-def mesh_lip_gap(offsets_m: np.ndarray) -> np.ndarray:
-    """(N,) distance (m) between the upper and lower lip centres of meshes given as offsets (metres)."""
-    up, lo = _lip_slots()
-    rest = template_head.template_head().face_basis[template_head.active_vertices()]
-    pos = rest[None] + offsets_m.reshape(len(offsets_m), -1, 3)
-    return np.linalg.norm(pos[:, up].mean(1) - pos[:, lo].mean(1), axis=1)
-
-
 @torch.no_grad()
 def predict_rig(m2r: FaceMesh2Rig | None, offsets: np.ndarray, chunk: int = 4096) -> np.ndarray:
     """Clamped rig values, as inference does; None means the rest pose (all zeros)."""
@@ -122,7 +100,7 @@ def evaluate(m2r: FaceMesh2Rig | None, data: EvalSet) -> Scores:
     gap = None
     if data.pbm is not None and data.pbm.any():
         sel = data.pbm
-        gap = 1000 * float(np.mean(np.abs(mesh_lip_gap(recon_m[sel]) - mesh_lip_gap(target_m[sel]))))
+        gap = 1000 * float(np.mean(np.abs(metrics.mesh_lip_gap(recon_m[sel]) - metrics.mesh_lip_gap(target_m[sel]))))
     return Scores(mesh, rig_mse, gap)
 
 
@@ -170,7 +148,7 @@ def reference_row(label: str, m2r: FaceMesh2Rig | None, sets: dict[str, EvalSet]
 def _pbm_mask(npz: Path, n_frames: int) -> np.ndarray:
     d = np.load(npz, allow_pickle=False)
     phones = [(float(s), float(e), str(p)) for s, e, p in zip(d["phones_start"], d["phones_end"], d["phones"])]
-    return frame_labels(phones, n_frames)[1]
+    return metrics.frame_labels(phones, n_frames)[1]
 
 
 def build_sets(corpus_dir: Path, data, model, gen_minutes: float, gt_frames: int, seed: int = 0,

@@ -7,7 +7,7 @@ import numpy as np
 
 from . import channels, rig
 from .phonemes import BILABIALS, is_silence
-from .template_head import template_head
+from .template_head import active_vertices, template_head
 
 CLOSED_GAP_M = 0.001  # lips closer than 1 mm count as closed
 REST_TOLERANCE = 0.05  # every rig value within this of 0 counts as the rest pose
@@ -20,6 +20,27 @@ def lip_gap(face_rig: np.ndarray) -> np.ndarray:
     upper = verts[:, head.vertex_groups["lip_upper_center"]].mean(1)
     lower = verts[:, head.vertex_groups["lip_lower_center"]].mean(1)
     return np.linalg.norm(upper - lower, axis=1)
+
+
+def lip_slots() -> tuple[np.ndarray, np.ndarray]:
+    """Positions of the upper and lower lip-centre vertices within the active vertices, the rows of
+    a model's mesh offsets."""
+    head, act = template_head(), active_vertices()
+    slots = []
+    for g in ("lip_upper_center", "lip_lower_center"):
+        idx = head.vertex_groups[g]
+        pos = np.searchsorted(act, idx)
+        if not np.array_equal(act[np.minimum(pos, len(act) - 1)], idx):
+            raise RuntimeError(f"vertex group {g} is not among the moving vertices")
+        slots.append(pos)
+    return slots[0], slots[1]
+
+
+def mesh_lip_gap(offsets_m: np.ndarray) -> np.ndarray:
+    """`lip_gap` of meshes given as active-vertex offsets (N, 3 * active) in metres."""
+    up, lo = lip_slots()
+    pos = template_head().face_basis[active_vertices()][None] + offsets_m.reshape(len(offsets_m), -1, 3)
+    return np.linalg.norm(pos[:, up].mean(1) - pos[:, lo].mean(1), axis=1)
 
 
 def frame_labels(phones: list[tuple[float, float, str]], n_frames: int) -> tuple[np.ndarray, np.ndarray]:

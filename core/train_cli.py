@@ -29,7 +29,7 @@ import torch
 import torch.distributed as dist
 
 from . import corpus as corpus_builder
-from . import style_presets, template_head
+from . import metrics, style_presets, template_head
 from .channels import FPS
 from .dataset import Corpus, Utterance, load_corpus
 from .inference import Voice2FaceModel
@@ -52,10 +52,8 @@ def log(msg: str) -> None:
 
 
 def face_lip_loss() -> LipGapLoss:
-    """The lip-gap term over the template's lip centre vertices (positions in the active set)."""
-    head = template_head.template_head()
-    slot = {v: i for i, v in enumerate(template_head.active_vertices())}
-    return LipGapLoss(*([slot[v] for v in head.vertex_groups[g]] for g in ("lip_upper_center", "lip_lower_center")))
+    """The lip-gap term over the template's lip centre vertices."""
+    return LipGapLoss(*metrics.lip_slots())
 
 
 def face_normal_loss(scale: float) -> NormalLoss:
