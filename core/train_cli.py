@@ -33,7 +33,7 @@ from . import metrics, style_presets, template_head
 from .channels import FPS
 from .dataset import Corpus, Utterance, load_corpus
 from .inference import Voice2FaceModel
-from .latent import Clip, optimize_latent
+from .latent import Clip, optimize_latent, slice_clip
 from .models import CVAE, CVAEConfig, FaceMesh2Rig
 from .performance import STYLE_PRESETS
 from .tongue_mesh2rig import TongueMesh2Rig
@@ -70,10 +70,8 @@ def neutral_clips(utts: list[Utterance], rng: np.random.Generator, n_clips: int 
         centre = int(rng.choice(u.bilabial_times) * FPS)
         t0 = max(0, min(u.n_frames - PRESET_CLIP_FRAMES, centre - PRESET_CLIP_FRAMES // 2))
         n = min(PRESET_CLIP_FRAMES, u.n_frames - t0)
-        windows = u.windows[t0:t0 + n + 2]
-        lo, hi = int(windows.min()), int(windows.max()) + 1  # only the bins these windows read
-        clips.append(Clip(torch.from_numpy(u.feats[lo:hi]), torch.from_numpy(windows - lo).long(),
-                          torch.from_numpy(u.face[t0:t0 + n])))
+        clips.append(slice_clip(torch.from_numpy(u.feats), torch.from_numpy(u.windows), t0,
+                                torch.from_numpy(u.face[t0:t0 + n])))
     return clips
 
 
