@@ -54,7 +54,7 @@ from . import audio, corpus
 from . import augment as aug
 from .files import write_atomic
 from .performance import Style
-from .real_clip import RealClip, Segment
+from .real_clip import RealClip, Segment, take_turns
 
 ROOT = Path("/usr/share/games/fillets-ng")
 LANG = "nl"
@@ -150,8 +150,7 @@ def selection_order(lines: Sequence[Line]) -> list[Line]:
     by_speaker: dict[str, list[Line]] = defaultdict(list)
     for line in sorted(lines, key=lambda ln: (zlib.crc32(ln.uid.encode()), ln.uid)):
         by_speaker[line.speaker].append(line)
-    queues = sorted(by_speaker.values(), key=lambda q: (-len(q), q[0].speaker))
-    return [q[i] for i in range(max(map(len, queues), default=0)) for q in queues if i < len(q)]
+    return take_turns(sorted(by_speaker.values(), key=lambda q: (-len(q), q[0].speaker)))
 
 
 # ---------------------------------------------------------------------------- DTW labeller

@@ -55,7 +55,7 @@ import numpy as np
 from . import audio
 from .files import write_atomic
 from .pocketsphinx_align import ALIGN_SILPROB, align_pocketsphinx, cmu_dictionary
-from .real_clip import RealClip
+from .real_clip import RealClip, take_turns
 
 QUEEN_1C = Path("/usr/share/scummvm/flight-of-the-amazon-queen/queen.1c")
 SR = audio.SAMPLE_RATE
@@ -275,8 +275,7 @@ def _order(who: dict[str, str]) -> list[str]:
     by_speaker: dict[str, list[str]] = defaultdict(list)
     for name in sorted(who, key=lambda n: hashlib.sha1(n.encode()).digest()):
         by_speaker[who[name]].append(name)
-    queues = [by_speaker[s] for s in sorted(by_speaker)]
-    return [q[i] for i in range(max(map(len, queues), default=0)) for q in queues if i < len(q)]
+    return take_turns([by_speaker[s] for s in sorted(by_speaker)])
 
 
 def _sound_seconds(samples: np.ndarray) -> float:

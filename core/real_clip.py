@@ -2,10 +2,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence, TypeVar
 
 import numpy as np
 
 Segment = tuple[float, float, str]
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -20,3 +22,9 @@ class RealClip:
     samples: np.ndarray
     segments: list[Segment]
     text: str = ""  # the words it says (subtitle or script)
+
+
+def take_turns(queues: Sequence[Sequence[T]]) -> list[T]:
+    """The queues' items one from each in turn (the first of every queue, then the second, ...), so
+    that any prefix of a real source's lines mixes its speakers."""
+    return [q[i] for i in range(max(map(len, queues), default=0)) for q in queues if i < len(q)]
