@@ -46,27 +46,38 @@ class PresetSettings:
     seed: int = 0
 
 
-def gold_utterances(corpus: Path, index: dict, speakers: set[str], model: Voice2FaceModel, limit: int
-                    ) -> list[Utterance]:
-    """Up to `limit` gold lines of each speaker, features normalized with the model's statistics."""
-    utts: list[Utterance] = []
+@dataclass
+class ReferenceLine:
+    """A held-out line the presets are made from, read once: its utterance (features normalized
+    with the model's statistics), audio, phones and loudness."""
+
+    utt: Utterance
+    samples: np.ndarray
+    segments: list[tuple[float, float, str]]
+    loudness: np.ndarray
+
+
+def reference_lines(corpus: Path, index: dict, speakers: set[str], model: Voice2FaceModel, limit: int
+                    ) -> list[ReferenceLine]:
+    """Up to `limit` gold lines of each speaker."""
+    lines: list[ReferenceLine] = []
+    per_speaker: dict[str, int] = {}
     for e in index["utterances"]:
-        if e["speaker"] in speakers and e["quality"] == "gold" and sum(u.speaker == e["speaker"] for u in utts) < limit:
+        if e["speaker"] in speakers and e["quality"] == "gold" and per_speaker.get(e["speaker"], 0) < limit:
+            per_speaker[e["speaker"]] = per_speaker.get(e["speaker"], 0) + 1
             u = load_utterance(corpus / "utt" / f"{e['id']}.npz")
             u.feats = model.stats.apply(u.feats).astype(np.float32)
-            utts.append(u)
-    return utts
+            data = np.load(corpus / "utt" / f"{e['id']}.npz", allow_pickle=False)
+            segs = [(float(a), float(b), str(p))
+                    for a, b, p in zip(data["phones_start"], data["phones_end"], data["phones"])]
+            samples = load_audio(corpus / "utt" / f"{e['id']}.wav")
+            lines.append(ReferenceLine(u, samples, segs, frame_loudness(samples, u.n_frames)))
+    return lines
 
 
-def restyled(corpus: Path, utts: list[Utterance], style: Style) -> list[Utterance]:
-    """The utterances with their phones re-performed in `style`."""
-    out = []
-    for u in utts:
-        data = np.load(corpus / "utt" / f"{u.uid}.npz", allow_pickle=False)
-        segs = [(float(a), float(b), str(p)) for a, b, p in zip(data["phones_start"], data["phones_end"], data["phones"])]
-        loud = frame_loudness(load_audio(corpus / "utt" / f"{u.uid}.wav"), u.n_frames)
-        out.append(replace(u, face_rig=perform(segs, u.n_frames, style, loud)[0]))
-    return out
+def restyled(lines: list[ReferenceLine], style: Style) -> list[Utterance]:
+    """The lines' utterances with their phones re-performed in `style`."""
+    return [replace(ln.utt, face_rig=perform(ln.segments, ln.utt.n_frames, style, ln.loudness)[0]) for ln in lines]
 
 
 def clips_of(utts: list[Utterance], model: Voice2FaceModel, cfg: PresetSettings, rng: np.random.Generator
@@ -84,12 +95,13 @@ def clips_of(utts: list[Utterance], model: Voice2FaceModel, cfg: PresetSettings,
     return clips, spans
 
 
-def fit_correction(model: Voice2FaceModel, corpus: Path, spans: list, z: np.ndarray) -> latent.RigCorrection:
-    """Rig correction from the generations with z to the clips' targets."""
+def fit_correction(model: Voice2FaceModel, samples: dict[str, np.ndarray], spans: list, z: np.ndarray
+                   ) -> latent.RigCorrection:
+    """Rig correction from the generations with z (of the audio in `samples`, by uid) to the clips' targets."""
     gen, target, faces = [], [], {}
     for u, t0, n in spans:
         if u.uid not in faces:
-            faces[u.uid] = generate(model, load_audio(corpus / "utt" / f"{u.uid}.wav"), z).face
+            faces[u.uid] = generate(model, samples[u.uid], z).face
         gen.append(faces[u.uid][t0:t0 + n])
         target.append(u.face_rig[t0:t0 + n])
     return latent.fit_rig_correction(gen, target)
@@ -109,16 +121,17 @@ def make_presets(model: Voice2FaceModel, corpus: Path, index: dict, kinds: list[
     model.presets / model.preset_corrections; returns what was done, for the manifest."""
     rng = np.random.default_rng(cfg.seed)
     ref_voices, _ = split_voices(index)
-    voice_utts = gold_utterances(corpus, index, set(ref_voices), model, cfg.lines_per_voice)
+    lines = reference_lines(corpus, index, set(ref_voices), model, cfg.lines_per_voice)
+    samples = {ln.utt.uid: ln.samples for ln in lines}
     info: dict = {}
     for kind in kinds:
         style = STYLE_PRESETS[kind]
-        clips, spans = clips_of(restyled(corpus, voice_utts, style), model, cfg, rng)
+        clips, spans = clips_of(restyled(lines, style), model, cfg, rng)
         t0 = time.perf_counter()
         res = latent.optimize_latent(model.face, clips, steps=cfg.steps, lr=cfg.lr)
         secs = time.perf_counter() - t0
         model.presets[kind] = res.z
-        model.preset_corrections[kind] = fit_correction(model, corpus, spans, res.z)
+        model.preset_corrections[kind] = fit_correction(model, samples, spans, res.z)
         n = sum(len(c.target) for c in clips)
         log(f"preset {kind}: {len(clips)} clips of {', '.join(ref_voices)}, {n / 30:.1f} s; "
             f"MSE {res.mse_zero:.4f} (z=0) -> {res.mse_after:.4f} in {secs:.1f} s")
