@@ -45,9 +45,9 @@ import soundfile as sf
 
 from . import augment as aug
 from . import espeak
-from .files import write_atomic
 from . import phonemes as ph
 from .channels import FACE_CHANNELS, FPS, TONGUE_CHANNELS
+from .files import write_atomic
 from .performance import Segment, Style, degrade_silver, frame_loudness, perform
 from .real_clip import RealClip
 
@@ -473,6 +473,14 @@ def write_utterance(utt_dir: Path, job: Job, audio: np.ndarray, segs: list[Segme
     return _entry(job, len(audio))
 
 
+def finished_entry(utt_dir: Path, job: Job) -> dict | None:
+    """The index entry of a job already on disk (its wav and npz both written), else None: resuming."""
+    wav = utt_dir / f"{job.uid}.wav"
+    if wav.exists() and (utt_dir / f"{job.uid}.npz").exists():
+        return _entry(job, sf.info(wav).frames)
+    return None
+
+
 def _entry(job: Job, n_samples: int) -> dict:
     return dict(id=job.uid, speaker=job.speaker.name, duration_s=round(n_samples / SR, 4),
                 n_frames=n_frames_for(n_samples), quality="silver" if job.silver else "gold",
@@ -556,11 +564,9 @@ def build(out: Path, minutes: float, seed: int = 0, jobs: int = 2,
         while len(batch) < BATCH and done_s + _avg_s() * (_inflight() + len(batch)) < target_s:
             job = plan(idx, speakers, seed, augment_share)
             idx += 1
-            wav, npz = utt_dir / f"{job.uid}.wav", utt_dir / f"{job.uid}.npz"
-            if wav.exists() and npz.exists():
-                n = sf.info(wav).frames
-                entries.append(_entry(job, n))
-                done_s += n / SR
+            if (done := finished_entry(utt_dir, job)) is not None:
+                entries.append(done)
+                done_s += done["duration_s"]
             else:
                 batch.append(job)
         return batch
@@ -639,10 +645,8 @@ def add_real_speech(out: Path, minutes: dict[str, float], seed: int, augment_sha
         for clip in clips:
             sp = speakers.setdefault(clip.speaker, real_speaker(source, clip, seed))
             job = real_job(clip, sp, augment_share)
-            if (utt_dir / f"{job.uid}.wav").exists() and (utt_dir / f"{job.uid}.npz").exists():
-                entries.append(_entry(job, sf.info(utt_dir / f"{job.uid}.wav").frames))
-            else:
-                entries.append(write_utterance(utt_dir, job, clip.samples, list(clip.segments)))
+            done = finished_entry(utt_dir, job)
+            entries.append(done if done is not None else write_utterance(utt_dir, job, clip.samples, list(clip.segments)))
         print(f"[corpus] {source}: {len(clips)} real lines, {sum(len(c.samples) for c in clips) / SR / 60:.1f} min, "
               f"{sum(s.engine == source for s in speakers.values())} speakers", flush=True)
     return list(speakers.values()), entries
