@@ -1,19 +1,21 @@
 """Lip-sync numbers of a model bundle on the held-out sets (DESIGN.md "How we measure", paper 4.2.1).
 
-    python bench/eval_lipsync.py [--bundle DIR] [--preset neutral] [--sets tts,real] [--full] [--untrained]
+    python bench/eval_lipsync.py [--bundle DIR] [--preset neutral] [--sets tts,real,queen] [--full] [--untrained]
 
 By default the TTS set is its quick fifth (every sentence once, the five flite voices taking turns:
 about 4 min of audio, under 2 min on 2 cores); --full runs all 300 clips (every voice speaks every
-sentence, about 20 min of audio).
+sentence, about 20 min of audio). The other sets always run whole.
 
 For each set (bench/eval_sets.py: held-out flite voices with exact timings; real read English
-force-aligned by pocketsphinx) prints, pooled over all clips of the set:
+force-aligned by pocketsphinx; the 11 kHz cartoonish voice acting of Flight of the Amazon Queen's
+characters that the corpus holds out whole, its subtitles force-aligned by pocketsphinx) prints,
+pooled over all clips of the set:
   P / R / F1   frame-level bilabial closure over speech frames (lip gap < metrics.CLOSED_GAP_M;
                positives = frames inside /p b m/ segments)
   events       share of /p b m/ segments with at least one closed frame
   rest         share of frames inside long pauses with the whole rig at rest
   jitter       RMS lip-vertex acceleration of the curves / that of the ground truth (TTS only:
-               real clips have no trustworthy ground-truth motion)
+               aligned clips, real and queen, have no trustworthy ground-truth motion)
   gap@pbm, gap@other   median lip gap (mm) in /p b m/ frames and in the other speech frames: says
                how far from closing a row is when its F1 reads 0
 for three rows: the model, the ground truth itself (performance.perform on the set's phones: an
@@ -170,7 +172,7 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--bundle", help="model bundle folder (default: weights_io/bundled, else data/train/bundle)")
     ap.add_argument("--preset", default="neutral", help="style preset of the bundle to generate with")
-    ap.add_argument("--sets", default=",".join(eval_sets.SETS), help="comma-separated: tts,real")
+    ap.add_argument("--sets", default=",".join(eval_sets.SETS), help="comma-separated, of: " + ",".join(eval_sets.SETS))
     ap.add_argument("--full", action="store_true", help="the whole TTS set (every voice x every sentence)")
     ap.add_argument("--untrained", action="store_true", help="random weights of the bundle architecture "
                                                              "(tests the bench and its speed, not a model)")

@@ -2,7 +2,7 @@
 
     python bench/eval_sets.py [--rebuild] [--spot-check]
 
-Two sets, built once and cached under data/eval (gitignored), loaded as `EvalItem`s:
+Three sets, built once and cached under data/eval (gitignored), loaded as `EvalItem`s:
 
 - ``tts``: held-out synthetic speech. A fixed list of sentences (below; written for this set, not
   drawn from the training corpus' grammar) spoken by every flite voice. flite is never used for
@@ -11,6 +11,11 @@ Two sets, built once and cached under data/eval (gitignored), loaded as `EvalIte
 - ``real``: real English read speech from Debian's pocketsphinx-testdata, restricted to the
   recordings whose words are known, force-aligned to phones with pocketsphinx's bundled en-us
   acoustic model and CMU dictionary. Timings are an aligner's (10 ms frames), not ground truth.
+- ``queen``: real English voice acting from the game Flight of the Amazon Queen (11 kHz, cartoonish
+  voices), every usable line of the characters the training corpus holds out whole
+  (`corpus.real_speaker_held_out`, corpus seed 0), so none of them is ever trained on. Phones are
+  pocketsphinx's forced alignment of the game's subtitles (`core/queen.py`, labels cached under
+  data/eval/queen-labels): again an aligner's timings, on audio further from the acoustic model.
 
 Ground-truth face curves are not cached: `ground_truth(item)` recomputes them from the phones with
 `performance.perform` (neutral style, the clip's frame loudness), so they follow the current
@@ -42,7 +47,7 @@ except ImportError:
         (_LINK / "voice2face").symlink_to(_ROOT)
     sys.path.insert(0, str(_LINK))
 
-from voice2face.core import audio, features, performance  # noqa: E402
+from voice2face.core import audio, corpus, features, performance, queen  # noqa: E402
 from voice2face.core import phonemes as ph  # noqa: E402
 from voice2face.core.files import write_atomic  # noqa: E402
 from voice2face.core.pocketsphinx_align import ALIGN_SILPROB, align_pocketsphinx  # noqa: E402
@@ -130,7 +135,7 @@ class EvalItem:
     id: str
     samples: np.ndarray          # float32 mono 16 kHz
     phones: list[Segment]        # (start_s, end_s, phone) in the project's lower-case names; silence "pau"
-    set: str                     # "tts" or "real"
+    set: str                     # one of SETS
     speaker: str
     text: str = ""
     words: list[Segment] = field(default_factory=list)  # (start_s, end_s, word) where an aligner gave them
@@ -262,12 +267,15 @@ def read_clip(path: Path) -> np.ndarray:
     return audio.load_audio(path)
 
 
-def _build_real(folder: Path) -> list[dict]:
+def _require_pocketsphinx(name: str) -> None:
     try:
         import pocketsphinx  # noqa: F401
     except ImportError as e:
-        raise RuntimeError("pocketsphinx is not installed (pip install pocketsphinx): "
-                           "cannot align the real English set") from e
+        raise RuntimeError(f"pocketsphinx is not installed (pip install pocketsphinx): cannot align the {name} set") from e
+
+
+def _build_real(folder: Path) -> list[dict]:
+    _require_pocketsphinx("real")
     if not PS_DATA.is_dir():
         raise RuntimeError(f"{PS_DATA} is missing (apt-get install pocketsphinx-testdata)")
     entries = []
@@ -278,14 +286,41 @@ def _build_real(folder: Path) -> list[dict]:
     return entries
 
 
+# ------------------------------------------------------------------------------------- queen set
+QUEEN_SEED = 0  # the corpus seed whose held-out characters make the set (the corpus' default seed)
+
+
+def queen_speakers() -> list[str]:
+    """The Flight of the Amazon Queen characters the corpus of QUEEN_SEED holds out whole."""
+    if not queen.QUEEN_1C.is_file():
+        raise RuntimeError(f"{queen.QUEEN_1C} is missing (apt-get install flight-of-the-amazon-queen): "
+                           "cannot build the queen set")
+    return sorted({s for s in queen.speakers().values() if corpus.real_speaker_held_out("queen", s, QUEEN_SEED)})
+
+
+def _build_queen(folder: Path, labels: Path) -> list[dict]:
+    """Every usable line of the held-out characters, labels cached in `labels` (kept across rebuilds
+    of the set: aligning all of them costs about a CPU minute)."""
+    held = set(queen_speakers())
+    _require_pocketsphinx("queen")
+    clips = queen.labelled_clips(labels, float("inf"), keep=held.__contains__)
+    return [_save(folder, EvalItem(c.uid, c.samples, list(c.segments), "queen", c.speaker, c.text, [], "aligned"))
+            for c in clips]
+
+
 # ------------------------------------------------------------------------------------ the cache
-SETS = ("tts", "real")
+SETS = ("tts", "real", "queen")
 
 
 def _version(name: str) -> str:
-    """Changes whenever what a set is built from changes (its list, voices, clips, this format)."""
-    spec = {"format": 3, "silprob": ALIGN_SILPROB, "pads": [LEAD_S, TAIL_S, PAUSE_S, DITHER], "tts": [FLITE_VOICES, SENTENCES], "real": [REAL_CLIPS]}[name] if name in SETS else None
-    return hashlib.sha1(json.dumps(spec).encode()).hexdigest()[:16]
+    """Changes whenever what a set is built from changes (its list, voices, clips, aligner, this format)."""
+    if name == "tts":
+        spec = [FLITE_VOICES, SENTENCES, [LEAD_S, TAIL_S, PAUSE_S, DITHER]]
+    elif name == "real":
+        spec = [REAL_CLIPS, ALIGN_SILPROB]
+    else:
+        spec = [queen.LABELLER, queen_speakers(), [queen.MIN_S, queen.MAX_S, queen.SPEECH_DBFS, queen.MIN_SOUND_S]]
+    return hashlib.sha1(json.dumps({"format": 3, name: spec}).encode()).hexdigest()[:16]
 
 
 def _save(folder: Path, it: EvalItem) -> dict:
@@ -324,13 +359,18 @@ def build(name: str, cache: Path = CACHE, jobs: int = 2, force: bool = False) ->
     if folder.exists():
         shutil.rmtree(folder)
     folder.mkdir(parents=True)
-    entries = _build_tts(folder, jobs) if name == "tts" else _build_real(folder)
+    if name == "tts":
+        entries = _build_tts(folder, jobs)
+    elif name == "real":
+        entries = _build_real(folder)
+    else:
+        entries = _build_queen(folder, Path(cache) / "queen-labels")
     write_atomic(index, json.dumps({"version": _version(name), "items": entries}, indent=1).encode())
     return folder
 
 
 def load(name: str, cache: Path = CACHE, jobs: int = 2) -> list[EvalItem]:
-    """The items of set `name` ("tts" or "real"), building and caching it first if needed."""
+    """The items of set `name` (one of SETS), building and caching it first if needed."""
     folder = build(name, cache, jobs)
     entries = json.loads((folder / "index.json").read_text())["items"]
     return [_load_item(folder, e) for e in entries]

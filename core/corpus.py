@@ -608,12 +608,17 @@ REAL_VAL_SHARE = 0.15  # share of real speakers held out whole
 REAL_NEUTRAL_SHARE = 0.3  # share of real lines performed in the neutral style
 
 
+def real_speaker_held_out(source: str, voice: str, seed: int) -> bool:
+    """Whether the corpus of `seed` holds real voice `voice` of `source` out whole (split "val"): a pure
+    function of the names, so evaluation sets can pick the same voices without building a corpus."""
+    return zlib.crc32(f"{seed}:{source}_{voice}".encode()) % 1000 < REAL_VAL_SHARE * 1000
+
+
 def real_speaker(source: str, clip: RealClip, seed: int) -> Speaker:
     """The corpus speaker of a real line; its split is a pure function of the voice's name."""
-    name = f"{source}_{clip.speaker}"
-    held = zlib.crc32(f"{seed}:{name}".encode()) % 1000 < REAL_VAL_SHARE * 1000
-    return Speaker(name=name, voice=clip.speaker, f0_mean=0.0, f0_std=0.0, stretch=1.0, neutral=False,
-                   split="val" if held else "train", engine=source, lang=clip.lang)
+    held = real_speaker_held_out(source, clip.speaker, seed)
+    return Speaker(name=f"{source}_{clip.speaker}", voice=clip.speaker, f0_mean=0.0, f0_std=0.0, stretch=1.0,
+                   neutral=False, split="val" if held else "train", engine=source, lang=clip.lang)
 
 
 def real_job(clip: RealClip, speaker: Speaker, augment_share: float) -> Job:

@@ -313,15 +313,17 @@ def _cached_label(cache: Path, name: str, samples: np.ndarray, said: str) -> tup
 
 
 def labelled_clips(
-    cache: Path, minutes: float, log: Callable[[str], None] = print, path: Path = QUEEN_1C
+    cache: Path, minutes: float, log: Callable[[str], None] = print, path: Path = QUEEN_1C,
+    keep: Callable[[str], bool] | None = None,
 ) -> list[RealClip]:
     """Clips of voiced lines with known speakers, `minutes` of audio (or all there is), phone-labelled
     from their subtitles; a clip's text is its subtitle.
 
     Speakers are taken in turn, so every character is in even at small sizes; lines whose subtitle
     cannot be aligned (see `dictionary_words`), lines under MIN_S or over MAX_S, near-silent ones and
-    ones pocketsphinx fails to align are skipped and counted. The same cache and minutes give the
-    same clips.
+    ones pocketsphinx fails to align are skipped and counted. `keep`, if given, picks the speakers
+    (e.g. the held-out ones, for evaluation): the others' lines are not considered at all, neither
+    decoded nor counted. The same cache, minutes and speakers give the same clips.
     """
     cache.mkdir(parents=True, exist_ok=True)
     entries = read_table(path)
@@ -331,7 +333,7 @@ def labelled_clips(
     skipped: Counter[str] = Counter()
     clips: list[RealClip] = []
     total = labelled_s = label_cpu = decode_cpu = decoded_s = 0.0
-    for name in _order(who):
+    for name in (n for n in _order(who) if keep is None or keep(who[n])):
         if total >= minutes * 60:
             break
         if name not in text:

@@ -8,12 +8,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from voice2face.core import channels, metrics
+from voice2face.core import channels, corpus, metrics, queen
+from voice2face.core.phonemes import BILABIALS
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 eval_sets = importlib.import_module("eval_sets")
 
 FPS = channels.FPS
+needs_pocketsphinx = pytest.mark.skipif(importlib.util.find_spec("pocketsphinx") is None,
+                                        reason="pocketsphinx not installed")
 OPEN, CLOSED = 0.01, 0.0  # lip gaps in metres
 
 
@@ -104,7 +107,7 @@ def test_ground_truth_of_a_flite_sentence_closes_the_lips():
     assert metrics.rest_share(face, phones) >= 0.9  # the 0.7 s pause between the parts rests
 
 
-@pytest.mark.skipif(importlib.util.find_spec("pocketsphinx") is None, reason="pocketsphinx not installed")
+@needs_pocketsphinx
 @pytest.mark.skipif(not (eval_sets.PS_DATA / "goforward.raw").is_file(), reason="pocketsphinx-testdata missing")
 def test_pocketsphinx_alignment_of_goforward():
     samples = eval_sets.read_clip(eval_sets.PS_DATA / "goforward.raw")
@@ -129,3 +132,27 @@ def test_pocketsphinx_alignment_of_goforward():
     assert len(sil) >= 2
     speech = energy(spoken[0][0], spoken[-1][1])
     assert max(sil) < 0.05 * speech  # >13 dB below the words
+
+
+@needs_pocketsphinx
+@pytest.mark.skipif(not queen.QUEEN_1C.is_file(),
+                    reason=f"{queen.QUEEN_1C} missing (apt-get install flight-of-the-amazon-queen)")
+def test_queen_set_is_the_held_out_characters_covered_by_phones():
+    items = eval_sets.load("queen")  # cached under data/eval; building it first aligns ~14 min of audio
+    characters = set(queen.speakers().values())
+    held = {s for s in characters if corpus.real_speaker_held_out("queen", s, eval_sets.QUEEN_SEED)}
+    assert held and held < characters
+    assert {it.speaker for it in items} == held  # every held-out character, no trained-on one
+    assert all(it.set == "queen" and it.timing == "aligned" and not it.words for it in items)
+    for it in items:
+        assert it.samples.dtype == np.float32 and it.samples.ndim == 1
+        assert it.phones[0][0] == 0.0 and abs(it.phones[-1][1] - it.duration_s) < 1e-6, it.id
+        assert all(abs(a[1] - b[0]) < 1e-6 and a[0] < a[1] for a, b in zip(it.phones, it.phones[1:])), it.id
+        assert any(p != "pau" for _, _, p in it.phones), it.id
+    assert sum(p in BILABIALS for it in items for _, _, p in it.phones) > len(items)
+    # the cached audio is the game's line as every sound is read (16 kHz), its text the subtitle
+    first = items[0]
+    name = first.id.removeprefix("queen-").upper() + ".SB"
+    entry = next(e for e in queen.read_table() if e.name == name)
+    assert np.array_equal(first.samples, queen.decode_sb(queen.read_entry(queen.QUEEN_1C, entry)))
+    assert first.text == queen.subtitles()[name]

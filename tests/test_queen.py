@@ -124,3 +124,12 @@ def test_the_cache_spares_a_second_alignment(labelled, monkeypatch):
     monkeypatch.setattr(queen, "align_pocketsphinx", no_aligning)
     again = queen.labelled_clips(cache, minutes=0.01, log=lambda _: None)
     assert [(c.uid, c.segments, c.text) for c in again] == [(c.uid, c.segments, c.text) for c in clips]
+
+
+@needs_pocketsphinx
+def test_keep_picks_the_speakers_before_anything_is_decoded(tmp_path):
+    logged = []
+    clips = queen.labelled_clips(tmp_path, minutes=0.05, log=logged.append, keep=lambda s: s == "queen-sec")
+    assert clips and {c.speaker for c in clips} == {"queen-sec"}
+    assert queen.labelled_clips(tmp_path, minutes=0.05, log=logged.append, keep=lambda _: False) == []
+    assert "in 0 clips from 0 speakers; skipped 0: none" in logged[-2]  # the others are not counted as skipped
