@@ -24,8 +24,11 @@ class CVAEConfig:
     window_bins: int = 64
     context: int = 3
     freq_channels: int = 32
-    time_channels: int = 32
-    lstm_hidden: int = 128
+    # The speech path (time stack, LSTM) is what finds a /p b m/ in the audio. At 32 and 128 it
+    # under-fitted its own training lines (closure F1 0.47 on them at 3,424 steps); 128 and 256 gave
+    # 0.60 there and 0.56 against 0.44 on held-out TTS, for 1.6x the training step time.
+    time_channels: int = 128
+    lstm_hidden: int = 256
     fc_hidden: int = 256
     z_dim: int = 16
     n_quality: int = N_QUALITY

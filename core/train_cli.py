@@ -42,8 +42,11 @@ from .training import (CVAETrainConfig, LipGapLoss, Mesh2RigTrainConfig, NormalL
 
 PRESET_CLIP_FRAMES = 20  # paper 3.1.2: short validation clips of ca. 20 frames
 DEFAULT_REAL = {"queen": 80.0, "fillets": 45.0}  # minutes of real speech (silver) per source
-FACE_STEPS = 12000  # the bundled model's: ~50 min at 4 steps/s on one core
-LIP_WEIGHT = 0.1  # the face cVAE's lip-gap loss against its mesh NLL (the gap's MSE is ~3x the mean)
+FACE_STEPS = 10000  # the bundled model's: ~65 min at 2.6 steps/s on one core
+LIP_WEIGHT = 1.5  # the face cVAE's lip-gap distance against its mesh NLL: 0.516 held-out TTS closure F1
+#                   at 3,424 steps against 0.495 at 0.5
+GOLD_SHARE = 0.6  # of the face cVAE's batch frames: silver (its closures lagged and undershot) is 60% of
+#                   the corpus, and as it was, the gold closures came out as a slit
 
 
 def log(msg: str) -> None:
@@ -73,6 +76,17 @@ def neutral_clips(utts: list[Utterance], rng: np.random.Generator, n_clips: int 
         clips.append(slice_clip(torch.from_numpy(u.feats), torch.from_numpy(u.windows), t0,
                                 torch.from_numpy(u.face[t0:t0 + n])))
     return clips
+
+
+def batch_gold_share(requested: float, utts: list[Utterance]) -> float | None:
+    """The face cVAE's gold share of batch frames: None (as the corpus has them) when asked for a
+    negative share or when the corpus has one tier only, where there is nothing to balance."""
+    tiers = {u.quality for u in utts}
+    if requested < 0 or len(tiers) < 2:
+        if requested >= 0:
+            log(f"gold share {requested:g} not applied: the training lines are all of one tier")
+        return None
+    return requested
 
 
 def gold_arrays(utts: list[Utterance], what: str) -> tuple[np.ndarray, np.ndarray]:
@@ -125,8 +139,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--m2r-steps", type=int, default=Mesh2RigTrainConfig.steps)
     ap.add_argument("--sigma", type=float, default=Mesh2RigTrainConfig.sigma, help="Mesh2Rig input noise")
     ap.add_argument("--lip-weight", type=float, default=LIP_WEIGHT, help="weight of the face cVAE's lip-gap loss")
-    ap.add_argument("--gold-share", type=float, default=None,
-                    help="share of gold frames in the face cVAE's batches (default: as the corpus has them)")
+    ap.add_argument("--gold-share", type=float, default=GOLD_SHARE,
+                    help="share of gold frames in the face cVAE's batches (negative: as the corpus has them)")
     ap.add_argument("--preset-steps", type=int, default=style_presets.PresetSettings.steps,
                     help="latent optimization steps of each bundled style preset")
     ap.add_argument("--seed", type=int, default=0)
@@ -145,7 +159,7 @@ def main(argv: list[str] | None = None) -> None:
     data = load_corpus(corpus_dir)
     log(f"loaded {len(data.train)} training and {len(data.val)} held-out utterances")
     face_cfg = CVAETrainConfig(steps=args.face_steps, seed=args.seed, lip_weight=args.lip_weight,
-                               gold_share=args.gold_share)
+                               gold_share=batch_gold_share(args.gold_share, data.train))
     tongue_cfg = CVAETrainConfig(steps=args.tongue_steps, seed=args.seed)
     m2r_cfg = Mesh2RigTrainConfig(steps=args.m2r_steps, sigma=args.sigma, seed=args.seed)
     model, summary = train_all(data, args.work / "checkpoints", face_cfg, tongue_cfg, m2r_cfg)

@@ -109,12 +109,19 @@ class NormalLoss:
 
 
 class LipGapLoss:
-    """MSE of the vector between the upper and lower lip centres (normalized units).
+    """Mean distance between the predicted and the true vector from the lower to the upper lip centre
+    (normalized units).
 
     The per-dimension mesh MSE spreads over 1,400 vertices, of which the few that decide whether
     the lips meet weigh next to nothing: a 1.5 mm slit at /p b m/ costs the MSE almost nothing
     but is what a viewer sees first. This term prices the gap itself (supervised, like the MSE).
+    A distance, not its square: where the audio leaves it unsure whether the lips meet, the squared
+    error is least at a half-closed slit (the mean of shut and open), the distance nearer the more
+    likely of the two. At 3,424 steps the distance (weight 0.5) gave held-out TTS closure F1 0.495
+    where the square gave 0.438 (weight 1.0) and 0.333 (weight 0.1).
     """
+
+    EPS = 1e-8  # under the square root: a finite gradient where the gaps agree exactly
 
     def __init__(self, upper: np.ndarray, lower: np.ndarray):
         self.upper = torch.from_numpy(np.asarray(upper)).long()  # indices of active vertices
@@ -125,7 +132,7 @@ class LipGapLoss:
         return v[..., self.upper, :].mean(-2) - v[..., self.lower, :].mean(-2)
 
     def __call__(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        return ((self.gap(pred) - self.gap(target)) ** 2).mean()
+        return (((self.gap(pred) - self.gap(target)) ** 2).sum(-1) + self.EPS).sqrt().mean()
 
 
 def cvae_losses(model: CVAE, batch: Batch, cfg: CVAETrainConfig, normal_loss: NormalLoss | None,

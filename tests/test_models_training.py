@@ -205,3 +205,20 @@ def test_gold_share_sets_the_tiers_share_of_each_batch():
     assert natural < 0.25 and abs(balanced - 0.7) < 0.05
     with pytest.raises(ValueError, match="both gold and silver"):
         sample_batch(utts[1:], "face", rng, 8, 16, 0.7)
+
+
+def test_lip_gap_loss_prefers_the_likelier_of_shut_and_open_to_a_slit_between():
+    """Where the same audio is shut 7 times in 10 and open 3, the loss is least at shut (a squared
+    error would put it at a 0.3 slit, which reads as open lips at /p b m/)."""
+    from voice2face.core.training import LipGapLoss
+    loss = LipGapLoss(np.array([0]), np.array([1]))  # vertex 0 the upper lip, vertex 1 the lower
+
+    def mesh(gap: float) -> torch.Tensor:
+        return torch.tensor([0.0, gap, 0.0, 0.0, 0.0, 0.0])
+
+    targets = torch.stack([mesh(0.0)] * 7 + [mesh(1.0)] * 3)
+    assert float(loss(targets, targets)) < 1e-3
+    candidates = np.linspace(0, 1, 21)
+    costs = [float(loss(mesh(g).expand(10, -1), targets)) for g in candidates]
+    assert candidates[int(np.argmin(costs))] == 0.0
+    assert costs[6] > costs[0]  # the mean's slit (0.3) costs more than shut
