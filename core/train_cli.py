@@ -11,8 +11,9 @@ every rank keeps the per-step batch, so the global batch is N times bigger:
 
     .venv/bin/torchrun --standalone --nproc_per_node N -m voice2face.core.train_cli --work data/train
 
-Rank 0 builds the corpus, logs, checkpoints, makes the style presets and writes the bundle. The
-tongue Mesh2Rig fit and the neutral preset are deterministic and run identically on every rank.
+Rank 0 builds the corpus, logs, checkpoints and, once the data-parallel stages are done, fits the
+tongue Mesh2Rig, makes the presets and writes the bundle; the other ranks stop there (on a 24 GB
+machine two ranks each holding the corpus ran out of memory in the tongue fit).
 """
 from __future__ import annotations
 
@@ -98,7 +99,8 @@ def gold_arrays(utts: list[Utterance], what: str) -> tuple[np.ndarray, np.ndarra
 
 
 def train_all(data: Corpus, work: Path, face_cfg: CVAETrainConfig, tongue_cfg: CVAETrainConfig,
-              m2r_cfg: Mesh2RigTrainConfig) -> tuple[Voice2FaceModel, dict]:
+              m2r_cfg: Mesh2RigTrainConfig) -> tuple[Voice2FaceModel | None, dict]:
+    """The networks, then (rank 0 only; None on the other ranks) the assembled model and neutral preset."""
     work.mkdir(parents=True, exist_ok=True)
     d_face, d_tongue = data.train[0].face.shape[1], next(u for u in data.train if u.tongue is not None).tongue.shape[1]
     face = CVAE(CVAEConfig(out_dim=d_face))
@@ -113,6 +115,8 @@ def train_all(data: Corpus, work: Path, face_cfg: CVAETrainConfig, tongue_cfg: C
     m2r = FaceMesh2Rig(x.shape[1], y.shape[1])
     hist = train_face_mesh2rig(m2r, x, y, m2r_cfg, work / "face_m2r.pt", log)
     summary["face_m2r_mse_last100"] = float(np.mean(hist[-100:])) if hist else None
+    if distributed()[0] != 0:
+        return None, summary
     tx, ty = gold_arrays(data.train, "tongue")
     tongue_m2r = TongueMesh2Rig.fit(tx * data.tongue_scale, ty)
     model = Voice2FaceModel(face, tongue, m2r, tongue_m2r, data.stats, data.face_scale, data.tongue_scale,

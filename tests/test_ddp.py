@@ -1,10 +1,13 @@
-"""Data-parallel training under torchrun: two CPU ranks (gloo) end with the same weights, rank 0's checkpoint."""
+"""Data-parallel training under torchrun: two CPU ranks (gloo) end with the same weights, rank 0's checkpoint;
+the training command itself on two ranks."""
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 RUN = """
@@ -54,3 +57,21 @@ def test_two_ranks_train_in_lockstep(tmp_path):
     assert not torch.equal(r0["init"]["dec_out.weight"], r0["final"]["dec_out.weight"])
     assert all(torch.equal(w, r1["m2r"][k]) for k, w in r0["m2r"].items())
     assert np.isfinite(r0["hist"]).all()
+
+
+@pytest.mark.skipif(shutil.which("festival") is None, reason="festival is not installed (apt-get install festival)")
+def test_the_training_command_runs_under_torchrun(tmp_path):
+    """The one training command on two ranks at toy size: one bundle with every preset, written by
+    rank 0 after the other rank has stopped with the data-parallel stages."""
+    from voice2face.core.performance import STYLE_PRESETS
+    from voice2face.weights_io.bundle import load_bundle
+    work = tmp_path / "train"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                           "-m", "voice2face.core.train_cli", "--work", str(work), "--minutes", "3", "--real", "",
+                           "--face-steps", "3", "--tongue-steps", "3", "--m2r-steps", "3", "--preset-steps", "2"],
+                          env=env, timeout=600, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert proc.stdout.count("bundle written") == 1
+    model = load_bundle(work / "bundle")
+    assert set(model.presets) == {"neutral", *STYLE_PRESETS}
