@@ -98,9 +98,9 @@ def gold_arrays(utts: list[Utterance], what: str) -> tuple[np.ndarray, np.ndarra
     return np.concatenate([u.tongue for u in gold]), np.concatenate([u.tongue_rig for u in gold])
 
 
-def train_all(data: Corpus, work: Path, face_cfg: CVAETrainConfig, tongue_cfg: CVAETrainConfig,
-              m2r_cfg: Mesh2RigTrainConfig) -> tuple[Voice2FaceModel | None, dict]:
-    """The networks, then (rank 0 only; None on the other ranks) the assembled model and neutral preset."""
+def train_networks(data: Corpus, work: Path, face_cfg: CVAETrainConfig, tongue_cfg: CVAETrainConfig,
+                   m2r_cfg: Mesh2RigTrainConfig) -> tuple[CVAE, CVAE, FaceMesh2Rig, dict]:
+    """The data-parallel stages (every rank): both cVAEs and the face Mesh2Rig, with their last losses."""
     work.mkdir(parents=True, exist_ok=True)
     d_face, d_tongue = data.train[0].face.shape[1], next(u for u in data.train if u.tongue is not None).tongue.shape[1]
     face = CVAE(CVAEConfig(out_dim=d_face))
@@ -115,8 +115,11 @@ def train_all(data: Corpus, work: Path, face_cfg: CVAETrainConfig, tongue_cfg: C
     m2r = FaceMesh2Rig(x.shape[1], y.shape[1])
     hist = train_face_mesh2rig(m2r, x, y, m2r_cfg, work / "face_m2r.pt", log)
     summary["face_m2r_mse_last100"] = float(np.mean(hist[-100:])) if hist else None
-    if distributed()[0] != 0:
-        return None, summary
+    return face, tongue, m2r, summary
+
+
+def assemble(data: Corpus, face: CVAE, tongue: CVAE, m2r: FaceMesh2Rig, summary: dict) -> Voice2FaceModel:
+    """The model from the trained networks (rank 0 only): the tongue Mesh2Rig fit and the neutral preset."""
     tx, ty = gold_arrays(data.train, "tongue")
     tongue_m2r = TongueMesh2Rig.fit(tx * data.tongue_scale, ty)
     model = Voice2FaceModel(face, tongue, m2r, tongue_m2r, data.stats, data.face_scale, data.tongue_scale,
@@ -127,7 +130,7 @@ def train_all(data: Corpus, work: Path, face_cfg: CVAETrainConfig, tongue_cfg: C
     summary["neutral_preset"] = {"clips_from": "neutral validation speakers" if data.neutral_val else "validation",
                                  "mse_z0": result.mse_zero, "mse_optimized": result.mse_after}
     log(f"neutral preset: reconstruction MSE {result.mse_zero:.4f} (z=0) -> {result.mse_after:.4f}")
-    return model, summary
+    return model
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -166,11 +169,12 @@ def main(argv: list[str] | None = None) -> None:
                                gold_share=batch_gold_share(args.gold_share, data.train))
     tongue_cfg = CVAETrainConfig(steps=args.tongue_steps, seed=args.seed)
     m2r_cfg = Mesh2RigTrainConfig(steps=args.m2r_steps, sigma=args.sigma, seed=args.seed)
-    model, summary = train_all(data, args.work / "checkpoints", face_cfg, tongue_cfg, m2r_cfg)
-    summary.update(corpus_minutes=index["total_minutes"], corpus_summary=index["summary"], face=asdict(face_cfg),
-                   tongue=asdict(tongue_cfg), m2r=asdict(m2r_cfg),
-                   n_train_utterances=len(data.train), n_val_utterances=len(data.val))
+    face, tongue, m2r, summary = train_networks(data, args.work / "checkpoints", face_cfg, tongue_cfg, m2r_cfg)
     if rank == 0:
+        model = assemble(data, face, tongue, m2r, summary)
+        summary.update(corpus_minutes=index["total_minutes"], corpus_summary=index["summary"],
+                       face=asdict(face_cfg), tongue=asdict(tongue_cfg), m2r=asdict(m2r_cfg),
+                       n_train_utterances=len(data.train), n_val_utterances=len(data.val))
         preset_cfg = style_presets.PresetSettings(steps=args.preset_steps, seed=args.seed)
         summary["style_presets"] = style_presets.make_presets(model, corpus_dir, index, list(STYLE_PRESETS),
                                                               preset_cfg, log)
