@@ -22,6 +22,7 @@ from .models import CVAE, GOLD, FaceMesh2Rig
 from .progress import Progress
 
 Log = Callable[[str], None]
+NORMAL_STRIDE = 4  # frames of a batch apart whose vertex normals the normal loss compares
 
 
 @dataclass
@@ -144,6 +145,8 @@ def cvae_losses(model: CVAE, batch: Batch, cfg: CVAETrainConfig, normal_loss: No
     latent learned to carry the frame's pose: decoding with the posterior had 7x less MSE than with
     z = 0, and the /p b m/ seals were in z, not in the audio path, so at inference (z a constant)
     the lips stayed 5 mm apart. A chunk-wide z cannot time a closure; it can hold the style.
+
+    Since z is the chunk's, each frame is predicted once, as inference does (`decode_chunks`).
     """
     u, rows = batch.windows.shape[:2]
     n = rows - 4
@@ -154,23 +157,33 @@ def cvae_losses(model: CVAE, batch: Batch, cfg: CVAETrainConfig, normal_loss: No
     pose = batch.targets[:, :n].flatten(0, 1)
     mu, logvar = (x.reshape(u, n, -1).mean(1) for x in model.encode_codes(enc_ctx, pose))  # (U, Z)
     z = mu + torch.randn_like(mu) * (0.5 * logvar).exp()
-    cond = model.condition(z.repeat_interleave(n, 0), batch.quality.repeat_interleave(n))
-    w5 = w.unfold(1, 5, 1)[:, :n].permute(0, 1, 4, 2, 3).flatten(0, 2)      # (U*L*5, bins, C)
-    dec = model.dec_time(w5, cond.repeat_interleave(5, 0)).reshape(u * n, 5, -1)
-    ctx = torch.stack([dec[:, j:j + 3] for j in range(3)], 1).flatten(0, 1)  # (U*L*3, 3, T)
-    pred = model.decode_codes(ctx).reshape(u * n, 3, -1)
-    tgt = batch.targets.unfold(1, 3, 1)[:, :n].permute(0, 1, 3, 2).flatten(0, 1)  # (U*L, 3, D)
+    pred = decode_chunks(model, w, z, batch.quality).flatten(0, 1)         # (U*(L+2), D)
+    tgt = batch.targets.flatten(0, 1)
     mse = ((pred - tgt) ** 2).mean()
     out = {
         "mse": mse,
         "nll": mse / (2 * cfg.observation_var),
         "kl": 0.5 * (mu ** 2 + logvar.exp() - 1 - logvar).sum(1).mean(),
     }
-    out["normal"] = normal_loss(pred[:, 0], tgt[:, 0]) if normal_loss is not None else torch.zeros(())
+    # Every NORMAL_STRIDE-th frame: the 3,000-triangle normals of all frames cost more than the
+    # network's forward and backward together, and neighbouring frames give nearly the same term.
+    out["normal"] = (normal_loss(pred[::NORMAL_STRIDE], tgt[::NORMAL_STRIDE]) if normal_loss is not None
+                     else torch.zeros(()))
     out["lip"] = lip_loss(pred, tgt) if lip_loss is not None else torch.zeros(())
     out["loss"] = (out["nll"] + cfg.kl_weight * out["kl"] + cfg.normal_weight * out["normal"]
                    + cfg.lip_weight * out["lip"])
     return out
+
+
+def decode_chunks(model: CVAE, windows: torch.Tensor, z: torch.Tensor, quality: torch.Tensor) -> torch.Tensor:
+    """Offsets (U, L+2, D) of frames t0..t0+L+1 of each chunk from the frequency codes of the windows of
+    frames t0-2..t0+L+1 (U, L+4, bins, C), one z per chunk: every window goes through the decoder's time
+    stack once and frame t is decoded from the codes of frames t-2..t, as `inference.decode_offsets` does."""
+    u, rows = windows.shape[:2]
+    cond = model.condition(z, quality).repeat_interleave(rows, 0)
+    dec = model.dec_time(windows.flatten(0, 1), cond).reshape(u, rows, -1)
+    ctx = dec.unfold(1, 3, 1).permute(0, 1, 3, 2)  # (U, L+2, 3, T)
+    return model.decode_codes(ctx.flatten(0, 1)).reshape(u, rows - 2, -1)
 
 
 def distributed() -> tuple[int, int]:

@@ -19,7 +19,7 @@ from voice2face.core.inference import decode_offsets, generate
 from voice2face.core.models import CVAE, CVAEConfig, FaceMesh2Rig
 from voice2face.core.tongue_mesh2rig import TongueMesh2Rig
 from voice2face.weights_io.bundle import MANIFEST, TENSORS, BundleError, load_bundle, save_bundle
-from voice2face.core.training import (CVAETrainConfig, Mesh2RigTrainConfig, train_cvae,
+from voice2face.core.training import (CVAETrainConfig, Mesh2RigTrainConfig, decode_chunks, train_cvae,
                                       train_face_mesh2rig)
 
 D = 12
@@ -47,12 +47,15 @@ def small_cvae() -> CVAE:
     return CVAE(CVAEConfig(out_dim=D, freq_channels=16, time_channels=16, lstm_hidden=24, fc_hidden=32, z_dim=4))
 
 
-def test_per_bin_decoding_equals_per_window_decoding():
+def decoding_case() -> tuple[CVAE, Utterance, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """An untrained small cVAE, an utterance, its features and windows, and a latent."""
     torch.manual_seed(0)
-    model = small_cvae().eval()
     u = synthetic_utterances(1)[0]
-    feats, windows = torch.from_numpy(u.feats), torch.from_numpy(u.windows).long()
-    z = torch.randn(4)
+    return small_cvae().eval(), u, torch.from_numpy(u.feats), torch.from_numpy(u.windows).long(), torch.randn(4)
+
+
+def test_per_bin_decoding_equals_per_window_decoding():
+    model, u, feats, windows, z = decoding_case()
     with torch.no_grad():
         fast = decode_offsets(model, feats, windows, z)
         cond = model.condition(z[None], torch.tensor([0]))
@@ -62,6 +65,18 @@ def test_per_bin_decoding_equals_per_window_decoding():
             slow.append(model.decode_codes(codes[None])[0])
     assert fast.shape == (u.n_frames, D)
     assert torch.allclose(fast, torch.stack(slow), atol=1e-5)
+
+
+def test_training_predicts_each_frame_as_inference_does():
+    """The training objective's predictions of a chunk equal what generation gives those frames."""
+    model, _, feats, windows, z = decoding_case()
+    t0, frames = 7, 9
+    with torch.no_grad():
+        whole = decode_offsets(model, feats, windows, z)
+        codes = model.freq(feats)[windows[t0:t0 + frames + 4]]
+        chunk = decode_chunks(model, codes[None], z[None], torch.tensor([0]))[0]
+    assert chunk.shape == (frames + 2, D)
+    assert torch.allclose(chunk, whole[t0:t0 + frames + 2], atol=1e-5)
 
 
 def test_cvae_training_loss_falls(tmp_path):
