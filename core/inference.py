@@ -76,10 +76,7 @@ def decoder_hidden(cvae: CVAE, feats: torch.Tensor, windows: torch.Tensor, z: to
     out = []
     for lo in range(0, n_frames, FRAME_CHUNK):
         hi = min(n_frames, lo + FRAME_CHUNK)
-        w = bin_codes[windows[lo:hi + k - 1]]                      # (m + k - 1, bins, C)
-        codes = cvae.dec_time(w, cond.expand(w.shape[0], -1))      # (m + k - 1, T)
-        ctx = codes.unfold(0, k, 1).transpose(1, 2)                # (m, k, T)
-        out.append(cvae.dec_hidden_features(ctx))
+        out.append(cvae.decode_windows(bin_codes[windows[lo:hi + k - 1]][None], cond)[0])
     return torch.cat(out)
 
 

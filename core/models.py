@@ -119,6 +119,16 @@ class CVAE(nn.Module):
         """codes (B, context, time_channels) for S_{t-2..t} -> mesh offsets (B, out_dim)."""
         return self.dec_out(self.dec_hidden_features(codes))
 
+    def decode_windows(self, windows: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """Decoder hidden features (U, rows - context + 1, fc_hidden) of consecutive frames from the frequency
+        codes of their windows (U, rows, bins, C), one condition per sequence (U, cond_dim): each window goes
+        through the time stack once, and frame t is decoded from the codes of frames t-2..t."""
+        u, rows = windows.shape[:2]
+        k = self.cfg.context
+        codes = self.dec_time(windows.flatten(0, 1), cond.repeat_interleave(rows, 0)).reshape(u, rows, -1)
+        ctx = codes.unfold(1, k, 1).permute(0, 1, 3, 2)  # (U, rows - k + 1, k, T)
+        return self.dec_hidden_features(ctx.flatten(0, 1)).reshape(u, rows - k + 1, -1)
+
     def dec_hidden_features(self, codes: torch.Tensor) -> torch.Tensor:
         """The decoder up to (not including) its output layer, so inference can fold that layer."""
         return self.dec_hidden(self.dec_lstm(codes)[0][:, -1])

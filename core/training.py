@@ -146,7 +146,7 @@ def cvae_losses(model: CVAE, batch: Batch, cfg: CVAETrainConfig, normal_loss: No
     z = 0, and the /p b m/ seals were in z, not in the audio path, so at inference (z a constant)
     the lips stayed 5 mm apart. A chunk-wide z cannot time a closure; it can hold the style.
 
-    Since z is the chunk's, each frame is predicted once, as inference does (`decode_chunks`).
+    Since z is the chunk's, each frame is predicted once, as inference does (`CVAE.decode_windows`).
     """
     u, rows = batch.windows.shape[:2]
     n = rows - 4
@@ -157,7 +157,7 @@ def cvae_losses(model: CVAE, batch: Batch, cfg: CVAETrainConfig, normal_loss: No
     pose = batch.targets[:, :n].flatten(0, 1)
     mu, logvar = (x.reshape(u, n, -1).mean(1) for x in model.encode_codes(enc_ctx, pose))  # (U, Z)
     z = mu + torch.randn_like(mu) * (0.5 * logvar).exp()
-    pred = decode_chunks(model, w, z, batch.quality).flatten(0, 1)         # (U*(L+2), D)
+    pred = model.dec_out(model.decode_windows(w, model.condition(z, batch.quality))).flatten(0, 1)  # (U*(L+2), D)
     tgt = batch.targets.flatten(0, 1)
     mse = ((pred - tgt) ** 2).mean()
     out = {
@@ -173,17 +173,6 @@ def cvae_losses(model: CVAE, batch: Batch, cfg: CVAETrainConfig, normal_loss: No
     out["loss"] = (out["nll"] + cfg.kl_weight * out["kl"] + cfg.normal_weight * out["normal"]
                    + cfg.lip_weight * out["lip"])
     return out
-
-
-def decode_chunks(model: CVAE, windows: torch.Tensor, z: torch.Tensor, quality: torch.Tensor) -> torch.Tensor:
-    """Offsets (U, L+2, D) of frames t0..t0+L+1 of each chunk from the frequency codes of the windows of
-    frames t0-2..t0+L+1 (U, L+4, bins, C), one z per chunk: every window goes through the decoder's time
-    stack once and frame t is decoded from the codes of frames t-2..t, as `inference.decode_offsets` does."""
-    u, rows = windows.shape[:2]
-    cond = model.condition(z, quality).repeat_interleave(rows, 0)
-    dec = model.dec_time(windows.flatten(0, 1), cond).reshape(u, rows, -1)
-    ctx = dec.unfold(1, 3, 1).permute(0, 1, 3, 2)  # (U, L+2, 3, T)
-    return model.decode_codes(ctx.flatten(0, 1)).reshape(u, rows - 2, -1)
 
 
 def distributed() -> tuple[int, int]:

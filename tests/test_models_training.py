@@ -19,7 +19,7 @@ from voice2face.core.inference import decode_offsets, generate
 from voice2face.core.models import CVAE, CVAEConfig, FaceMesh2Rig
 from voice2face.core.tongue_mesh2rig import TongueMesh2Rig
 from voice2face.weights_io.bundle import MANIFEST, TENSORS, BundleError, load_bundle, save_bundle
-from voice2face.core.training import (CVAETrainConfig, Mesh2RigTrainConfig, decode_chunks, train_cvae,
+from voice2face.core.training import (CVAETrainConfig, Mesh2RigTrainConfig, train_cvae,
                                       train_face_mesh2rig)
 
 D = 12
@@ -73,8 +73,8 @@ def test_training_predicts_each_frame_as_inference_does():
     t0, frames = 7, 9
     with torch.no_grad():
         whole = decode_offsets(model, feats, windows, z)
-        codes = model.freq(feats)[windows[t0:t0 + frames + 4]]
-        chunk = decode_chunks(model, codes[None], z[None], torch.tensor([0]))[0]
+        codes = model.freq(feats)[windows[t0:t0 + frames + 4]]  # the chunk's windows, as sample_batch cuts them
+        chunk = model.dec_out(model.decode_windows(codes[None], model.condition(z[None], torch.tensor([0]))))[0]
     assert chunk.shape == (frames + 2, D)
     assert torch.allclose(chunk, whole[t0:t0 + frames + 2], atol=1e-5)
 
