@@ -148,9 +148,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--sigma", type=float, default=Mesh2RigTrainConfig.sigma, help="Mesh2Rig input noise")
     ap.add_argument("--lip-weight", type=float, default=LIP_WEIGHT, help="weight of the face cVAE's lip-gap loss")
     ap.add_argument("--kl-weight", type=float, default=CVAETrainConfig.kl_weight,
-                    help="weight per nat of the face cVAE's KL term (more: less of the chunk's pose in z)")
-    ap.add_argument("--style-from-other-chunk", action="store_true",
-                    help="the face cVAE's z from another chunk of the same line than the frames it decodes")
+                    help="weight per nat of the face cVAE's KL term")
     ap.add_argument("--gold-share", type=float, default=GOLD_SHARE,
                     help="share of gold frames in the face cVAE's batches (negative: as the corpus has them)")
     ap.add_argument("--preset-steps", type=int, default=style_presets.PresetSettings.steps,
@@ -171,8 +169,7 @@ def main(argv: list[str] | None = None) -> None:
     data = load_corpus(corpus_dir)
     log(f"loaded {len(data.train)} training and {len(data.val)} held-out utterances")
     face_cfg = CVAETrainConfig(steps=args.face_steps, seed=args.seed, lip_weight=args.lip_weight,
-                               kl_weight=args.kl_weight, style_from_other_chunk=args.style_from_other_chunk,
-                               gold_share=batch_gold_share(args.gold_share, data.train))
+                               kl_weight=args.kl_weight, gold_share=batch_gold_share(args.gold_share, data.train))
     tongue_cfg = CVAETrainConfig(steps=args.tongue_steps, seed=args.seed)
     m2r_cfg = Mesh2RigTrainConfig(steps=args.m2r_steps, sigma=args.sigma, seed=args.seed)
     face, tongue, m2r, summary = train_networks(data, args.work / "checkpoints", face_cfg, tongue_cfg, m2r_cfg)

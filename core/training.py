@@ -35,7 +35,6 @@ class CVAETrainConfig:
     normal_weight: float = 1.0  # vertex-normal cosine loss (Eq. 6)
     lip_weight: float = 0.0     # lip-gap loss (`LipGapLoss`); the face cVAE trains with LIP_WEIGHT
     gold_share: float | None = None  # share of gold frames per batch (None: as the corpus has them)
-    style_from_other_chunk: bool = False  # z from another chunk of the same line (`cvae_losses`)
     checkpoint_s: float = 120.0
     observation_var: float = 0.5  # fixed variance of the Gaussian likelihood (Eq. 4), normalized units
     seed: int = 0
@@ -47,15 +46,13 @@ class Batch:
     windows: torch.Tensor  # (U, L + 4, 64) bin indices into feats for frames t0-2 .. t0+L+1
     targets: torch.Tensor  # (U, L + 2, D) normalized offsets of frames t0 .. t0+L+1
     quality: torch.Tensor  # (U,)
-    style: Batch | None = None  # with other_chunk: another chunk of each chunk's line, for the encoder
 
 
 def sample_batch(utts: list[Utterance], target: str, rng: np.random.Generator, chunks: int, frames: int,
-                 gold_share: float | None = None, other_chunk: bool = False) -> Batch:
+                 gold_share: float | None = None) -> Batch:
     """Random chunks of consecutive frames, utterances drawn in proportion to their length; with
     gold_share, that share of the frames drawn from gold utterances (the rest from silver) however
-    the corpus divides its minutes. With other_chunk, `style` holds a second chunk of each line,
-    drawn independently of the first."""
+    the corpus divides its minutes."""
     usable = [u for u in utts if u.n_frames >= frames + 2]
     weights = np.array([u.n_frames for u in usable], np.float64)
     if gold_share is not None:
@@ -64,16 +61,9 @@ def sample_batch(utts: list[Utterance], target: str, rng: np.random.Generator, c
             raise ValueError("gold_share needs both gold and silver utterances")
         weights = np.where(gold, gold_share / weights[gold].sum(), (1 - gold_share) / weights[~gold].sum()) * weights
     picks = rng.choice(len(usable), size=chunks, p=weights / weights.sum())
-    batch = _chunks([usable[i] for i in picks], target, rng, frames)
-    if other_chunk:
-        batch.style = _chunks([usable[i] for i in picks], target, rng, frames)
-    return batch
-
-
-def _chunks(lines: list[Utterance], target: str, rng: np.random.Generator, frames: int) -> Batch:
-    """One chunk of `frames` consecutive frames at a random place in each line."""
     feats, wins, tgts, qual = [], [], [], []
-    for u in lines:
+    for i in picks:
+        u = usable[i]
         t0 = int(rng.integers(0, u.n_frames - frames - 1))
         w = u.windows[t0:t0 + frames + 4]
         lo = int(w.min())
@@ -154,18 +144,21 @@ def cvae_losses(model: CVAE, batch: Batch, cfg: CVAETrainConfig, normal_loss: No
     With a z per frame (the paper's temporal latent stability, z_t decoding frames t..t+2) the
     latent learned to carry the frame's pose: decoding with the posterior had 7x less MSE than with
     z = 0, and the /p b m/ seals were in z, not in the audio path, so at inference (z a constant)
-    the lips stayed 5 mm apart. A chunk-wide z still holds some of the chunk's timing: on training
-    lines, decoding each chunk with its own posterior scored closure F1 0.81 against 0.75 with the
-    line's. With cfg.style_from_other_chunk (the batch's `style` chunks) z comes from elsewhere in
-    the same line, so it can only carry what the whole line shares: its style, as at inference.
+    the lips stayed 5 mm apart. A chunk-wide z still holds some of the chunk's timing (on training
+    lines, each chunk decoded with its own posterior scored closure F1 0.81, with the line's 0.75),
+    but taking z from another chunk of the same line instead did worse on held-out TTS (F1 0.47:
+    precision 0.85, recall 0.33), as did a 5x KL weight (0.64): what z holds of a chunk helps.
 
     Since z is the chunk's, each frame is predicted once, as inference does (`CVAE.decode_windows`).
     """
-    w = _window_codes(model, batch)                                        # (U, L+4, bins, C)
-    if batch.style is None:
-        mu, logvar = _chunk_posterior(model, batch, w)
-    else:
-        mu, logvar = _chunk_posterior(model, batch.style)
+    u, rows = batch.windows.shape[:2]
+    n = rows - 4
+    codes = model.freq(batch.feats)
+    w = codes[torch.arange(u)[:, None, None], batch.windows]               # (U, L+4, bins, C)
+    enc = model.enc_time(w.flatten(0, 1)).reshape(u, rows, -1)
+    enc_ctx = enc.unfold(1, 3, 1)[:, :n].permute(0, 1, 3, 2).flatten(0, 1)  # (U*L, 3, T)
+    pose = batch.targets[:, :n].flatten(0, 1)
+    mu, logvar = (x.reshape(u, n, -1).mean(1) for x in model.encode_codes(enc_ctx, pose))  # (U, Z)
     z = mu + torch.randn_like(mu) * (0.5 * logvar).exp()
     pred = model.dec_out(model.decode_windows(w, model.condition(z, batch.quality))).flatten(0, 1)  # (U*(L+2), D)
     tgt = batch.targets.flatten(0, 1)
@@ -183,24 +176,6 @@ def cvae_losses(model: CVAE, batch: Batch, cfg: CVAETrainConfig, normal_loss: No
     out["loss"] = (out["nll"] + cfg.kl_weight * out["kl"] + cfg.normal_weight * out["normal"]
                    + cfg.lip_weight * out["lip"])
     return out
-
-
-def _window_codes(model: CVAE, batch: Batch) -> torch.Tensor:
-    """Frequency codes of every window of a batch's chunks: (U, rows, bins, C)."""
-    codes = model.freq(batch.feats)
-    return codes[torch.arange(len(codes))[:, None, None], batch.windows]
-
-
-def _chunk_posterior(model: CVAE, batch: Batch, w: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """mu, logvar (U, Z) of each chunk: its frames' posteriors (pose a_t, audio S_{t-2..t}) averaged.
-    `w`: the batch's window codes, when the caller has them already."""
-    w = _window_codes(model, batch) if w is None else w
-    u, rows = w.shape[:2]
-    n = rows - 4
-    enc = model.enc_time(w.flatten(0, 1)).reshape(u, rows, -1)
-    enc_ctx = enc.unfold(1, 3, 1)[:, :n].permute(0, 1, 3, 2).flatten(0, 1)  # (U*L, 3, T)
-    pose = batch.targets[:, :n].flatten(0, 1)
-    return tuple(x.reshape(u, n, -1).mean(1) for x in model.encode_codes(enc_ctx, pose))
 
 
 def distributed() -> tuple[int, int]:
@@ -330,8 +305,7 @@ def train_cvae(model: CVAE, utts: list[Utterance], target: str, cfg: CVAETrainCo
     model.train()
     for step in range(start, cfg.steps):
         _cosine_lr(opt, cfg.lr, step, cfg.steps)
-        batch = sample_batch(utts, target, rng, cfg.chunks, cfg.chunk_frames, cfg.gold_share,
-                             cfg.style_from_other_chunk)
+        batch = sample_batch(utts, target, rng, cfg.chunks, cfg.chunk_frames, cfg.gold_share)
         losses = objective(batch, cfg, normal_loss, lip_loss)
         opt.zero_grad()
         losses["loss"].backward()

@@ -222,25 +222,6 @@ def test_gold_share_sets_the_tiers_share_of_each_batch():
         sample_batch(utts[1:], "face", rng, 8, 16, 0.7)
 
 
-def test_style_chunk_is_another_part_of_the_same_line():
-    """With other_chunk the encoder reads a chunk of the decoded chunk's own line (so z can carry the
-    line's style) drawn apart from it (so z cannot carry the decoded frames' timing)."""
-    from voice2face.core.training import sample_batch
-    utts = synthetic_utterances(6)
-    batch = sample_batch(utts, "face", np.random.default_rng(0), 64, 8, other_chunk=True)
-    starts = []
-    for tgt, style_tgt in zip(batch.targets.numpy(), batch.style.targets.numpy()):
-        owner = [u for u in utts if any(np.array_equal(u.face[t:t + len(tgt)], tgt) for t in range(u.n_frames))]
-        assert len(owner) == 1
-        t1 = [t for t in range(owner[0].n_frames) if np.array_equal(owner[0].face[t:t + len(tgt)], style_tgt)]
-        t0 = [t for t in range(owner[0].n_frames) if np.array_equal(owner[0].face[t:t + len(tgt)], tgt)]
-        assert t1, "the style chunk is not from the decoded chunk's line"
-        starts.append(t1[0] != t0[0])
-    assert np.mean(starts) > 0.8
-    assert torch.equal(batch.quality, batch.style.quality)
-    assert sample_batch(utts, "face", np.random.default_rng(0), 4, 8).style is None
-
-
 def test_lip_gap_loss_prefers_the_likelier_of_shut_and_open_to_a_slit_between():
     """Where the same audio is shut 7 times in 10 and open 3, the loss is least at shut (a squared
     error would put it at a 0.3 slit, which reads as open lips at /p b m/)."""
