@@ -43,10 +43,11 @@ from .training import (CVAETrainConfig, LipGapLoss, Mesh2RigTrainConfig, NormalL
 
 PRESET_CLIP_FRAMES = 20  # paper 3.1.2: short validation clips of ca. 20 frames
 DEFAULT_REAL = {"queen": 80.0, "fillets": 45.0}  # minutes of real speech (silver) per source
-FACE_STEPS = 10000  # the bundled model's: 72 min at 2.2-2.3 steps/s on one core then; the step of
-#                    `training.cvae_losses` runs 5.2/s (about 32 min). 20,000 steps did no better
-LIP_WEIGHT = 1.5  # the face cVAE's lip-gap distance against its mesh NLL: 0.516 held-out TTS closure F1
-#                   at 3,424 steps against 0.495 at 0.5
+FACE_STEPS = 10000  # the bundled model's: 37 min at 4.3-5 steps/s on one core, sharing the machine with a
+#                    second training. 20,000 steps did no better
+LIP_WEIGHT = 3.0  # the face cVAE's lip-gap distance against its mesh NLL. Whole runs, held-out TTS / real
+#                   English / queen closure F1: 1.5 gave 0.702 / 0.560 / 0.271, 3 0.699 / 0.595 / 0.328,
+#                   5 0.709 / 0.548 / 0.348 (one seed each)
 GOLD_SHARE = 0.6  # of the face cVAE's batch frames: silver (its closures lagged and undershot) is 60% of
 #                   the corpus, and as it was, the gold closures came out as a slit
 
