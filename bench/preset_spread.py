@@ -1,0 +1,67 @@
+"""How much the neutral preset's own clip draw moves held-out closure F1, on one trained bundle.
+
+    python bench/preset_spread.py [--bundle DIR] [--corpus data/train/corpus] [--draws 5] [--clips 24]
+
+Training makes the bundled "neutral" z by latent optimization on `--clips` closure-centred clips
+drawn from the corpus's neutral held-out lines (`train_cli.neutral_clips`, draw 0). This script
+re-runs that optimization for draws 0..N-1 of the clips, with the networks fixed, and prints each
+z's norm, reconstruction MSE and held-out TTS quick-set closure P / R / F1
+(`eval_lipsync.evaluate_set`), then the mean and spread of F1: the part of a bundle's score that
+comes from the preset rather than the networks.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import eval_lipsync  # noqa: E402
+import eval_sets  # noqa: E402
+
+from voice2face.core import rig  # noqa: E402
+from voice2face.core.dataset import Utterance, load_utterance  # noqa: E402
+from voice2face.core.inference import Voice2FaceModel  # noqa: E402
+from voice2face.core.latent import optimize_latent  # noqa: E402
+from voice2face.core.train_cli import neutral_clips  # noqa: E402
+
+
+def neutral_lines(corpus: Path, model: Voice2FaceModel) -> list[Utterance]:
+    """The corpus's neutral held-out lines, normalized as training normalized them."""
+    index = json.loads((corpus / "index.json").read_text())
+    neutral = set(index["split"]["val_neutral"])
+    lines = [load_utterance(corpus / "utt" / f"{e['id']}.npz") for e in index["utterances"] if e["speaker"] in neutral]
+    for u in lines:
+        u.feats = model.stats.apply(u.feats).astype(np.float32)
+        u.face = rig.face_offsets(u.face_rig) / model.face_scale
+    return lines
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--bundle", help="model bundle folder (default: as bench/eval_lipsync.py)")
+    ap.add_argument("--corpus", type=Path, default=Path("data/train/corpus"), help="the corpus the bundle trained on")
+    ap.add_argument("--draws", type=int, default=5)
+    ap.add_argument("--clips", type=int, default=24, help="clips per draw (training uses 24)")
+    args = ap.parse_args(argv)
+    from voice2face.weights_io.bundle import load_bundle
+    model = load_bundle(eval_lipsync.find_bundle(args.bundle))
+    lines = neutral_lines(args.corpus, model)
+    items = eval_sets.quick_subset(eval_sets.load("tts"))
+    print(f"{len(lines)} neutral held-out lines; held-out TTS quick set, {len(items)} clips")
+    f1s = []
+    for draw in range(args.draws):
+        res = optimize_latent(model.face, neutral_clips(lines, np.random.default_rng(draw), args.clips))
+        t = eval_lipsync.evaluate_set(model, res.z, items)[0]["model"]
+        p, r, f1 = eval_lipsync.Tally.prf(t.tp, t.fp, t.fn)
+        f1s.append(f1)
+        print(f"draw {draw}: |z| {np.linalg.norm(res.z):5.2f}  MSE {res.mse_zero:.4f} -> {res.mse_after:.4f}  "
+              f"P {p:.3f} R {r:.3f} F1 {f1:.3f}", flush=True)
+    print(f"F1 mean {np.mean(f1s):.3f}, min {min(f1s):.3f}, max {max(f1s):.3f} over {args.draws} draws")
+
+
+if __name__ == "__main__":
+    main()
