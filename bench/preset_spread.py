@@ -43,7 +43,8 @@ def neutral_lines(corpus: Path, model: Voice2FaceModel) -> list[Utterance]:
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--bundle", help="model bundle folder (default: as bench/eval_lipsync.py)")
-    ap.add_argument("--corpus", type=Path, default=Path("data/train/corpus"), help="the corpus the bundle trained on")
+    ap.add_argument("--corpus", type=Path, default=eval_lipsync.ROOT / "data" / "train" / "corpus",
+                    help="the corpus the bundle trained on (default: the training command's)")
     ap.add_argument("--draws", type=int, default=5)
     ap.add_argument("--clips", type=int, default=24, help="clips per draw (training uses 24)")
     args = ap.parse_args(argv)
