@@ -27,6 +27,7 @@ class CVAEConfig:
     # The speech path (time stack, LSTM) is what finds a /p b m/ in the audio. At 32 and 128 it
     # under-fitted its own training lines (closure F1 0.47 on them at 3,424 steps); 128 and 256 gave
     # 0.60 there and 0.56 against 0.44 on held-out TTS, for 1.6x the training step time.
+    # Wider again (192 and 384) scored lower: held-out TTS 0.675 and 0.589 (seeds 0, 1) against 0.699, 0.646.
     time_channels: int = 128
     lstm_hidden: int = 256
     fc_hidden: int = 256
