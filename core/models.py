@@ -23,7 +23,7 @@ class CVAEConfig:
     n_features: int = 39
     window_bins: int = 64
     context: int = 3
-    freq_channels: int = 32
+    freq_channels: int = 32  # 64 scored no better: held-out TTS 0.725 and 0.613 (seeds 0, 1)
     # The speech path (time stack, LSTM) is what finds a /p b m/ in the audio. At 32 and 128 it
     # under-fitted its own training lines (closure F1 0.47 on them at 3,424 steps); 128 and 256 gave
     # 0.60 there and 0.56 against 0.44 on held-out TTS, for 1.6x the training step time.
