@@ -124,7 +124,8 @@ def frame_f1(model: Probe, clips: list[Clip]) -> tuple[float, float, float, floa
         c = p > th
         tp, fp, fn = (c & y & s).sum(), (c & ~y & s).sum(), (~c & y & s).sum()
         pr, rc = tp / max(tp + fp, 1), tp / max(tp + fn, 1)
-        best = max(best, (2 * pr * rc / pr_rc if (pr_rc := pr + rc) else 0.0, th, pr, rc))
+        f1 = 2 * pr * rc / (pr + rc) if pr + rc else 0.0
+        best = max(best, (f1, th, pr, rc))
     return best
 
 
