@@ -31,6 +31,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import eval_sets  # noqa: E402  (also makes `voice2face` importable)
+from eval_lipsync import Tally  # noqa: E402
 
 from voice2face.core import audio, features, metrics  # noqa: E402
 from voice2face.core.models import CVAEConfig, FrequencyStack, TimeStack, init_leaky  # noqa: E402
@@ -123,8 +124,7 @@ def frame_f1(model: Probe, clips: list[Clip]) -> tuple[float, float, float, floa
     for th in THRESHOLDS:
         c = p > th
         tp, fp, fn = (c & y & s).sum(), (c & ~y & s).sum(), (~c & y & s).sum()
-        pr, rc = tp / max(tp + fp, 1), tp / max(tp + fn, 1)
-        f1 = 2 * pr * rc / (pr + rc) if pr + rc else 0.0
+        pr, rc, f1 = Tally.prf(int(tp), int(fp), int(fn))
         best = max(best, (f1, th, pr, rc))
     return best
 
