@@ -25,6 +25,7 @@ import eval_sets  # noqa: E402  (also makes `voice2face` importable)
 from eval_lipsync import Tally  # noqa: E402
 
 from voice2face.core import audio, features, metrics  # noqa: E402
+from voice2face.core.pocketsphinx_align import decode_utterance, pcm16  # noqa: E402
 
 PS_FRAMES_PER_S = 100  # pocketsphinx's default frame rate
 BILABIAL_PHONES = frozenset({"P", "B", "M"})
@@ -41,10 +42,8 @@ def allphone_decoder(lw: float):
 
 
 def recognize(decoder, samples: np.ndarray) -> Recognized:
-    pcm = (np.clip(samples, -1, 1) * 32767).astype("<i2").tobytes()
-    decoder.start_utt()
-    decoder.process_raw(pcm, full_utt=True)
-    decoder.end_utt()
+    """The phones pocketsphinx recognizes in 16 kHz speech, with their pocketsphinx frame spans."""
+    decode_utterance(decoder, pcm16(samples))
     return [(s.word, s.start_frame, s.end_frame) for s in decoder.seg()]
 
 
@@ -63,9 +62,7 @@ def score_set(decoder, items: list[eval_sets.EvalItem]) -> Tally:
     for it in items:
         n = features.frame_count(len(it.samples))
         closed = bilabial_frames(recognize(decoder, it.samples), n)
-        sc = metrics.closure_scores(np.where(closed, 0.0, 1.0), it.phones)  # a gap of 0 m where closed
-        tally.tp, tally.fp, tally.fn = tally.tp + sc.tp, tally.fp + sc.fp, tally.fn + sc.fn
-        tally.events, tally.hits = tally.events + sc.n_events, tally.hits + sc.n_hits
+        tally.add_closures(metrics.closure_scores(np.where(closed, 0.0, 1.0), it.phones), it.speaker)  # gap 0 m: closed
     return tally
 
 

@@ -62,18 +62,21 @@ class Tally:
 
     def add(self, face: np.ndarray, item: eval_sets.EvalItem, gap: np.ndarray | None = None) -> None:
         gap = metrics.lip_gap(face) if gap is None else gap
-        sc = metrics.closure_scores(gap, item.phones)
+        self.add_closures(metrics.closure_scores(gap, item.phones), item.speaker)
         speech, positive = metrics.frame_labels(item.phones, len(gap))
         self.gap_pbm.append(gap[positive])
         self.gap_other.append(gap[speech & ~positive])
-        self.tp, self.fp, self.fn = self.tp + sc.tp, self.fp + sc.fp, self.fn + sc.fn
-        self.events += sc.n_events
-        self.hits += sc.n_hits
-        by = self.f1_by_speaker[item.speaker]
-        by[0], by[1], by[2] = by[0] + sc.tp, by[1] + sc.fp, by[2] + sc.fn
         pause = metrics.pause_frames(item.phones, len(face))
         self.pause += int(pause.sum())
         self.rest += int((np.abs(face[pause]).max(1) < metrics.REST_TOLERANCE).sum()) if pause.any() else 0
+
+    def add_closures(self, sc: metrics.ClosureScores, speaker: str) -> None:
+        """One clip's closure counts, pooled and per speaker."""
+        self.tp, self.fp, self.fn = self.tp + sc.tp, self.fp + sc.fp, self.fn + sc.fn
+        self.events += sc.n_events
+        self.hits += sc.n_hits
+        by = self.f1_by_speaker[speaker]
+        by[0], by[1], by[2] = by[0] + sc.tp, by[1] + sc.fp, by[2] + sc.fn
 
     def add_jitter(self, jitter: float, n_frames: int) -> None:
         self.acc_sq += jitter ** 2 * max(0, n_frames - 2)

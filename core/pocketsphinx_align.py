@@ -18,11 +18,13 @@ ALIGN_SILPROB = 1.0  # pocketsphinx's optional-silence prior between words (its 
                      # most commas' pauses: 3 of 9 on flite clips, against 9 of 9 and none spurious at 1.0)
 
 
-def _pcm(samples: np.ndarray) -> bytes:
+def pcm16(samples: np.ndarray) -> bytes:
+    """Float samples in [-1, 1] as the 16-bit little-endian PCM pocketsphinx decodes."""
     return (np.clip(samples, -1, 1) * 32767).astype("<i2").tobytes()
 
 
-def _ps_decode(decoder, pcm: bytes) -> None:
+def decode_utterance(decoder, pcm: bytes) -> None:
+    """One whole utterance through `decoder` (its results are then read off the decoder)."""
     decoder.start_utt()
     decoder.process_raw(pcm, no_search=False, full_utt=True)
     decoder.end_utt()
@@ -53,12 +55,12 @@ def align_pocketsphinx(samples: np.ndarray, text: str, silprob: float = ALIGN_SI
     """
     from pocketsphinx import Decoder
 
-    pcm = _pcm(samples)
+    pcm = pcm16(samples)
     decoder = Decoder(lm=None, bestpath=False, loglevel="FATAL", samprate=SR, silprob=silprob)
     decoder.set_align_text(text)
-    _ps_decode(decoder, pcm)        # first pass: word segmentation
+    decode_utterance(decoder, pcm)        # first pass: word segmentation
     decoder.set_alignment()
-    _ps_decode(decoder, pcm)        # second pass: phone and state durations
+    decode_utterance(decoder, pcm)        # second pass: phone and state durations
     alignment = decoder.get_alignment()
     if alignment is None:
         raise RuntimeError(f"pocketsphinx could not align {text!r}")
