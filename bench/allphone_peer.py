@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -34,11 +35,23 @@ Recognized = list[tuple[str, int, int]]  # (phone, first frame, last frame), poc
 
 
 def allphone_decoder(lw: float):
-    """A pocketsphinx decoder for phone recognition with its bundled en-us phone n-gram."""
+    """A pocketsphinx decoder for phone recognition with its bundled en-us phone n-gram.
+
+    It keeps the acoustic model's front-end settings but for its noise removal, whose noise estimate
+    carries over from one utterance to the next: with it, a clip's phones depended on the clip decoded
+    before (7 of 9 corpus lines came out different when decoded after other lines than before).
+    """
     from pocketsphinx import Decoder, get_model_path
 
-    return Decoder(allphone=os.path.join(get_model_path(), "en-us", "en-us-phone.lm.bin"), lw=lw,
-                   beam=1e-20, pbeam=1e-20, loglevel="FATAL", samprate=audio.SAMPLE_RATE)
+    models = get_model_path()
+    with open(os.path.join(models, "en-us", "en-us", "feat.params"), encoding="ascii") as f:
+        params = [line for line in f if not line.startswith("-remove_noise")]
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "feat.params")
+        with open(path, "w", encoding="ascii") as f:
+            f.writelines(params + ["-remove_noise no\n"])
+        return Decoder(allphone=os.path.join(models, "en-us", "en-us-phone.lm.bin"), featparams=path, lw=lw,
+                       beam=1e-20, pbeam=1e-20, loglevel="FATAL", samprate=audio.SAMPLE_RATE)
 
 
 def recognize(decoder, samples: np.ndarray) -> Recognized:

@@ -4,11 +4,13 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from voice2face.core import metrics
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 peer = importlib.import_module("allphone_peer")
+eval_sets = importlib.import_module("eval_sets")
 
 
 def test_frames_inside_a_recognized_bilabial_are_marked():
@@ -27,3 +29,13 @@ def test_recognition_matching_the_labels_scores_a_perfect_closure_row():
     wrong = peer.bilabial_frames([("T", 10, 19), ("M", 20, 29)], 21)  # the /p/ heard as T, an M inside the vowel
     sc = metrics.closure_scores(np.where(wrong, 0.0, 1.0), phones)
     assert sc.tp == 0 and sc.fp == 3 and sc.n_hits == 0
+
+
+@pytest.mark.skipif(not (eval_sets.PS_DATA / "goforward.raw").is_file(), reason="pocketsphinx-testdata missing")
+def test_a_clip_is_recognized_the_same_whatever_was_decoded_before():
+    decoder = peer.allphone_decoder(2.0)
+    clip = eval_sets.read_clip(eval_sets.PS_DATA / "goforward.raw")
+    first = peer.recognize(decoder, clip)
+    peer.recognize(decoder, eval_sets.read_clip(eval_sets.PS_DATA / "something.raw"))
+    assert peer.recognize(decoder, clip) == first
+    assert first[0][0] == "SIL" and any(p != "SIL" for p, _, _ in first)
