@@ -4,7 +4,7 @@
 
 Prints, for a 60 s line and for 200 lines of 2-6 s (espeak-ng speech, 48 kHz WAV files):
 CPU seconds (time.process_time, this process, all its threads) per audio second for each stage
-(decode, features, network, Mesh2Rig, curve file, keying) and in total, the same for the
+(decode, features, network, Mesh2Rig, phones: the recognizer and the lip seal, curve file, keying) and in total, the same for the
 per-frame baseline (same weights; each frame's 3 windows built from the features, the frequency
 stack run on each window's 64 bins, time stack, LSTM, decoder, full mesh, Mesh2Rig, one frame
 at a time; keys with keyframe_insert), the ratio and the largest difference between the two.
@@ -34,7 +34,7 @@ WORDS = ("the quick brown fox jumps over a lazy dog while people bake bread maps
          "river mother brought paper boats for my small brother we must move before the market opens "
          "please put both bottles back behind the blue cabinet nobody remembers the moment the bells "
          "began to ring above the empty museum every evening").split()
-STAGES = ("decode", "features", "network", "mesh2rig", "curves", "keying")
+STAGES = ("decode", "features", "network", "mesh2rig", "phones", "curves", "keying")
 
 
 def log(msg: str) -> None:
@@ -91,6 +91,7 @@ def make_audio(n_short: int = 200, seed: int = 0) -> tuple[Path, list[Path]]:
 def per_frame_curves(model, samples: np.ndarray, z: np.ndarray, timings: dict):
     """The straightforward implementation: one frame at a time, each window from the features."""
     import torch
+    from voice2face.core import lip_seal
     from voice2face.core.inference import RigCurves, speech_inputs
 
     t = time.process_time()
@@ -117,7 +118,11 @@ def per_frame_curves(model, samples: np.ndarray, z: np.ndarray, timings: dict):
             net, m2r = net + t1 - t0, m2r + t2 - t1
     timings["network"] = timings.get("network", 0.0) + net
     timings["mesh2rig"] = timings.get("mesh2rig", 0.0) + m2r
-    return RigCurves(face, tongue)
+    t = time.process_time()
+    seal = lip_seal.seal_weights(samples, n_frames)
+    face = lip_seal.seal_lips(face, seal)
+    timings["phones"] = timings.get("phones", 0.0) + time.process_time() - t
+    return RigCurves(face, tongue, seal)
 
 
 class Keyer:
@@ -302,7 +307,7 @@ def cpu_name() -> str:
 
 
 def print_table(results: dict) -> None:
-    cols = ("decode", "features", "network", "mesh2rig", "curves", "keying")
+    cols = STAGES
     head = f"{'':28s}" + "".join(f"{c:>10s}" for c in cols) + f"{'total':>10s}"
     print(head)
     for name, r in results.items():

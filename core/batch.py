@@ -473,7 +473,7 @@ def generate_line(line: Line, model, style, preset: str, model_fp: str, out: Pat
         seconds = len(samples) / SAMPLE_RATE
         fps = int(channels.FPS) if float(channels.FPS).is_integer() else channels.FPS
         doc = curve_document(line.id, fps, channels.FACE_CHANNELS + channels.TONGUE_CHANNELS,
-                             np.concatenate([style.face_output(curves.face), curves.tongue], 1), str(line.audio),
+                             np.concatenate([style.face_output(curves), curves.tongue], 1), str(line.audio),
                              seconds, model_fp,
                              preset)
         path = curve_path(out, line.id)

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from . import features
+from . import features, lip_seal
 from .models import CVAE, GOLD, FaceMesh2Rig
 from .tongue_mesh2rig import TongueMesh2Rig
 
@@ -44,8 +44,9 @@ class Voice2FaceModel:
 class RigCurves:
     """Rig values at the model's 30 fps: frame t is audio time t / 30 s."""
 
-    face: np.ndarray    # (n_frames, len(FACE_CHANNELS))
+    face: np.ndarray    # (n_frames, len(FACE_CHANNELS)), lips sealed by `seal`
     tongue: np.ndarray  # (n_frames, len(TONGUE_CHANNELS))
+    seal: np.ndarray | None = None  # (n_frames,) lip_seal.seal_weights: re-applied after a style's rig correction
 
 
 def speech_inputs(samples: np.ndarray, stats: features.FeatureStats) -> tuple[torch.Tensor, torch.Tensor]:
@@ -105,7 +106,8 @@ def generate_unfolded(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray
     face = model.face_m2r(decode_offsets(model.face, feats, windows, face_z)).clamp(0, 1)
     tongue_off = decode_offsets(model.tongue, feats, windows, torch.zeros(model.tongue.cfg.z_dim))
     tongue = model.tongue_m2r(tongue_off.numpy() * model.tongue_scale)
-    return RigCurves(face.numpy().astype(np.float32), np.clip(tongue, 0, 1))
+    seal = lip_seal.seal_weights(samples, len(face))
+    return RigCurves(lip_seal.seal_lips(face.numpy(), seal), np.clip(tongue, 0, 1), seal)
 
 
 def _face_z(model: Voice2FaceModel, z: np.ndarray | None) -> np.ndarray:
@@ -220,8 +222,9 @@ def rig_curves(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None
     frequency stacks run once per 8 ms bin the chunk's windows reach, the time stacks once per
     window, the LSTMs over 3 window codes per frame, and the folded output layers (see
     `FoldedHeads`). Memory is bounded by the chunk, not the clip, and chunking does not change
-    the result. `timings` (a dict), if given, accumulates CPU seconds for "features",
-    "network" and "mesh2rig".
+    the result. Then the lips are sealed where the phone recognizer hears /p b m/ (`lip_seal`).
+    `timings` (a dict), if given, accumulates CPU seconds for "features", "network", "mesh2rig"
+    and "phones" (the recognizer and the seal).
     """
     clock = _Clock(timings)
     chunk = frame_chunk or FRAME_CHUNK
@@ -252,4 +255,7 @@ def rig_curves(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None
         proj = hidden[1].double().numpy() @ fold.tongue_w + fold.tongue_b
         tongue[lo:hi] = np.clip(_tongue_from_projection(model.tongue_m2r, proj), 0, 1)
         clock.lap("mesh2rig")
-    return RigCurves(face, tongue)
+    seal = lip_seal.seal_weights(samples, n_frames)
+    face = lip_seal.seal_lips(face, seal)
+    clock.lap("phones")
+    return RigCurves(face, tongue, seal)

@@ -1,6 +1,7 @@
 """Python packages the add-on needs beyond Blender's own, and an operator that installs them.
 
-A stock Blender ships numpy but not torch, librosa, soundfile or safetensors. They are installed
+A stock Blender ships numpy but not torch, librosa, soundfile, safetensors or pocketsphinx (the phone
+recognizer whose /p b m/ seal the lips). They are installed
 into the extension's own site-packages folder, which register() puts on sys.path.
 """
 from __future__ import annotations
@@ -12,7 +13,7 @@ import sys
 import bpy
 
 PACKAGES = {"torch": "torch==2.13.0", "librosa": "librosa==0.11.0", "soundfile": "soundfile==0.14.0",
-            "safetensors": "safetensors==0.8.0"}
+            "safetensors": "safetensors==0.8.0", "pocketsphinx": "pocketsphinx==5.1.1"}
 
 
 def missing_packages() -> list[str]:
@@ -34,7 +35,7 @@ def add_site_packages() -> None:
 
 
 class VOICE2FACE_OT_install_dependencies(bpy.types.Operator):
-    """Install torch, librosa, soundfile and safetensors into this extension's own folder (needs internet)"""
+    """Install torch, librosa, soundfile, safetensors and pocketsphinx into this extension's own folder (needs internet)"""
 
     bl_idname = "voice2face.install_dependencies"
     bl_label = "Install Dependencies"

@@ -71,7 +71,7 @@ def generate_for_strip(context, strip_name: str = "") -> LipSyncResult:
     style = scene_style(settings, model)
     curves = generate(model, samples, style.z)
     frames, times = sound.strip_frames(strip, scene)
-    out = np.concatenate([style.face_output(curves.face), curves.tongue], 1)
+    out = np.concatenate([style.face_output(curves), curves.tongue], 1)
     values = curves_at_times(apply_intensity(out, style.intensity), times)
     by_name = dict(zip(channels.FACE_CHANNELS + channels.TONGUE_CHANNELS, values.T))
     targets.use_euler_jaw(chans)

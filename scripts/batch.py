@@ -146,7 +146,7 @@ def main(argv: list[str]) -> int:
     try:
         import torch
     except ImportError as e:
-        print(f"error: {e}. Voice2Face needs torch, librosa, soundfile and safetensors in this Python "
+        print(f"error: {e}. Voice2Face needs torch, librosa, soundfile, safetensors and pocketsphinx in this Python "
               "(in Blender: enable the installed extension and use Install Dependencies in its preferences, "
               "or put them on PYTHONPATH)", file=sys.stderr)
         return 2

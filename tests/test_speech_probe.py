@@ -4,6 +4,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from voice2face.core import features
 from voice2face.core.models import CVAEConfig
@@ -40,6 +41,7 @@ def test_batch_labels_are_the_frames_of_their_windows():
 
 
 def test_probe_learns_a_cue_on_the_labelled_frames():
+    torch.manual_seed(0)  # its own init: after the whole suite's tests, the RNG state left once gave a start that learnt nothing
     rng = np.random.default_rng(1)
     clips = [_clip(80, rng, cue=4.0) for _ in range(6)]
     untrained = probe.frame_f1(probe.Probe(SMALL).eval(), clips)[0]

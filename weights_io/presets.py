@@ -21,7 +21,9 @@ from typing import Mapping
 import numpy as np
 
 from ..core.channels import FACE_CHANNELS
+from ..core.inference import RigCurves
 from ..core.latent import MAX_INTENSITY, RigCorrection, blend_corrections, style_latent
+from ..core.lip_seal import seal_lips
 from .bundle import BUNDLED, cached_bundle, model_fingerprint
 
 FORMAT = "voice2face-preset"
@@ -88,9 +90,12 @@ class StyleChoice:
     label: str
     correction: RigCorrection | None = None
 
-    def face_output(self, face: np.ndarray) -> np.ndarray:
-        """The generated face rig values as this style delivers them (before intensity)."""
-        return face if self.correction is None else self.correction.apply(face)
+    def face_output(self, curves: RigCurves) -> np.ndarray:
+        """The generated face rig values as this style delivers them (before intensity): its rig
+        correction, then the lip seals again, which a correction of the jaw or mouthClose would undo."""
+        if self.correction is None:
+            return curves.face
+        return seal_lips(self.correction.apply(curves.face), curves.seal)
 
 
 def choose_style(model, preset: str, scene_presets: Mapping[str, Preset] | None = None, blend_with: str = "",

@@ -1,0 +1,69 @@
+"""core/lip_seal: recognized P, B and M become the frames inside them, and those frames' lips meet."""
+import importlib
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from voice2face.core import lip_seal, metrics
+from voice2face.core.channels import FACE_CHANNELS
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+eval_sets = importlib.import_module("eval_sets")
+needs_goforward = pytest.mark.skipif(not (eval_sets.PS_DATA / "goforward.raw").is_file(),
+                                     reason="pocketsphinx-testdata missing")
+
+
+def test_frames_inside_a_recognized_bilabial_are_marked():
+    # pocketsphinx frames are 10 ms: P spans 0.10-0.20 s, i.e. 30 fps frames 3, 4 and 5 (frame 6 is at 0.2 s)
+    recognized = [("SIL", 0, 9), ("P", 10, 19), ("AA", 20, 39), ("M", 40, 45), ("T", 46, 60)]
+    marked = lip_seal.bilabial_frames(recognized, 20)
+    assert np.flatnonzero(marked).tolist() == [3, 4, 5, 12, 13]
+
+
+def test_recognition_matching_the_labels_scores_a_perfect_closure_row():
+    phones = [(0.0, 0.1, "pau"), (0.1, 0.2, "p"), (0.2, 0.4, "aa"), (0.4, 0.5, "m"), (0.5, 0.7, "t")]
+    recognized = [("SIL", 0, 9), ("P", 10, 19), ("AA", 20, 39), ("M", 40, 49), ("T", 50, 69)]
+    closed = lip_seal.bilabial_frames(recognized, 21)
+    sc = metrics.closure_scores(np.where(closed, 0.0, 1.0), phones)
+    assert (sc.tp, sc.fp, sc.fn, sc.n_hits, sc.n_events) == (6, 0, 0, 2, 2)
+    wrong = lip_seal.bilabial_frames([("T", 10, 19), ("M", 20, 29)], 21)  # the /p/ heard as T, an M inside the vowel
+    sc = metrics.closure_scores(np.where(wrong, 0.0, 1.0), phones)
+    assert sc.tp == 0 and sc.fp == 3 and sc.n_hits == 0
+
+
+def test_sealed_frames_close_the_lips_and_leave_the_rest():
+    face = np.zeros((6, len(FACE_CHANNELS)), np.float32)  # an open jaw, a smile, the mouth a little wide
+    face[:, FACE_CHANNELS.index("jawOpen")] = [0.2, 0.3, 0.4, 0.25, 0.3, 0.2]
+    face[:, FACE_CHANNELS.index("mouthSmileLeft")] = face[:, FACE_CHANNELS.index("mouthSmileRight")] = 0.3
+    face[:, FACE_CHANNELS.index("mouthStretchLeft")] = 0.1
+    weights = np.array([0, 0.5, 1, 1, 0.5, 0], np.float32)
+    out = lip_seal.seal_lips(face, weights)
+    gap, before = metrics.lip_gap(out), metrics.lip_gap(face)
+    assert (gap[2:4] < metrics.CLOSED_GAP_M).all() and (before[2:4] > 2 * metrics.CLOSED_GAP_M).all()
+    assert (gap[[1, 4]] < before[[1, 4]]).all() and (gap[[1, 4]] > gap[2:4].max()).all()  # half a seal beside
+    assert np.array_equal(out[[0, 5]], face[[0, 5]])
+    others = [i for i, c in enumerate(FACE_CHANNELS) if c != "mouthClose"]
+    assert np.array_equal(out[:, others], face[:, others])  # jaw, funnel, smile: the cVAE's
+    assert lip_seal.seal_lips(face, None) is face
+
+
+@needs_goforward
+def test_a_clip_is_recognized_the_same_whatever_was_decoded_before():
+    clip = eval_sets.read_clip(eval_sets.PS_DATA / "goforward.raw")
+    first = lip_seal.recognize(clip)
+    lip_seal.recognize(eval_sets.read_clip(eval_sets.PS_DATA / "something.raw"))
+    assert lip_seal.recognize(clip) == first
+    assert first[0][0] == "SIL" and any(p != "SIL" for p, _, _ in first)
+
+
+@needs_goforward
+def test_long_audio_is_recognized_in_pieces_on_one_timeline(monkeypatch):
+    samples = eval_sets.read_clip(eval_sets.PS_DATA / "goforward.raw")
+    head = lip_seal.recognize(samples[:16000])
+    monkeypatch.setattr(lip_seal, "PIECE_S", 1.0)
+    segs = lip_seal.recognize(samples)
+    assert segs[:len(head)] == head
+    assert all(a[2] < b[1] for a, b in zip(segs, segs[1:]))  # in order across the piece boundaries
+    assert segs[-1][2] >= 270
