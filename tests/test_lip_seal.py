@@ -67,3 +67,21 @@ def test_long_audio_is_recognized_in_pieces_on_one_timeline(monkeypatch):
     assert segs[:len(head)] == head
     assert all(a[2] < b[1] for a, b in zip(segs, segs[1:]))  # in order across the piece boundaries
     assert segs[-1][2] >= 270
+
+
+@needs_goforward
+def test_generation_seals_the_recognized_frames_even_after_a_style_correction(tiny_model):
+    from voice2face.core.inference import generate
+    from voice2face.core.latent import RigCorrection
+    from voice2face.weights_io.presets import StyleChoice
+
+    samples = eval_sets.read_clip(eval_sets.PS_DATA / "something.raw")  # "do something": an M the recognizer hears
+    curves = generate(tiny_model, samples)
+    assert np.array_equal(curves.seal, lip_seal.seal_weights(samples, len(curves.face)))
+    sealed = curves.seal == 1
+    assert sealed.any() and (metrics.lip_gap(curves.face)[sealed] < metrics.CLOSED_GAP_M).all()
+    n = len(FACE_CHANNELS)
+    shut_off = RigCorrection(np.where(np.arange(n) == FACE_CHANNELS.index("mouthClose"), 0.0, 1.0), np.zeros(n))
+    styled = StyleChoice(np.zeros(4, np.float32), 1.0, "test", shut_off).face_output(curves)
+    assert (metrics.lip_gap(styled)[sealed] < metrics.CLOSED_GAP_M).all()
+    assert (styled[~(curves.seal > 0), FACE_CHANNELS.index("mouthClose")] == 0).all()  # the correction did apply
