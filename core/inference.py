@@ -46,7 +46,7 @@ class RigCurves:
 
     face: np.ndarray    # (n_frames, len(FACE_CHANNELS)), lips sealed by `seal`
     tongue: np.ndarray  # (n_frames, len(TONGUE_CHANNELS))
-    seal: np.ndarray | None = None  # (n_frames,) lip_seal.seal_weights: re-applied after a style's rig correction
+    seal: np.ndarray    # (n_frames,) lip_seal.seal_weights: re-applied after a style's rig correction
 
 
 def speech_inputs(samples: np.ndarray, stats: features.FeatureStats) -> tuple[torch.Tensor, torch.Tensor]:

@@ -82,10 +82,8 @@ def seal_weights(samples: np.ndarray, n_frames: int) -> np.ndarray:
     return np.maximum(inside, edges).astype(np.float32)
 
 
-def seal_lips(face: np.ndarray, weights: np.ndarray | None) -> np.ndarray:
-    """Face rig values with mouthClose raised towards the lips-meet value by `weights` (None: unchanged)."""
-    if weights is None:
-        return face
+def seal_lips(face: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Face rig values with mouthClose raised towards the lips-meet value by `weights` (0: unchanged)."""
     out = np.array(face, np.float32)
     sealed = np.clip(seal_to_mouth_close(np.ones(len(out)), out[:, JAW]), 0.0, 1.0)
     out[:, CLOSE] = np.maximum(out[:, CLOSE], weights * sealed)

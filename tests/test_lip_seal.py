@@ -46,7 +46,6 @@ def test_sealed_frames_close_the_lips_and_leave_the_rest():
     assert np.array_equal(out[[0, 5]], face[[0, 5]])
     others = [i for i, c in enumerate(FACE_CHANNELS) if c != "mouthClose"]
     assert np.array_equal(out[:, others], face[:, others])  # jaw, funnel, smile: the cVAE's
-    assert lip_seal.seal_lips(face, None) is face
 
 
 @needs_goforward
