@@ -3,10 +3,12 @@
 Why: pocketsphinx's phone recognizer (allphone search with its bundled US-English acoustic model and
 phone n-gram, trained on far more speech than our corpus) finds /p b m/ frames better than the
 bundled cVAE's lips (closure F1 0.771 against 0.699 on held-out TTS, 0.650 against 0.595 on real
-English), and sealing the cVAE's curves on the frames it marks beats both on held-out TTS (0.758)
-and beats the cVAE on every set (README "Measured"). A seal only raises mouthClose, to the value at
-which the rig's lips meet for the frame's own jaw (`performance.seal_to_mouth_close`), so jaw, funnel
-and smile stay the cVAE's; the frame either side gets half a seal so the lips do not snap shut. bpy-free.
+English), and sealing the cVAE's curves on the frames it marks beats the cVAE on every set (README
+"Measured"). A seal raises mouthClose to the value at which the rig's lips meet for the frame's own jaw
+(`performance.seal_to_mouth_close`) and takes out the channels that part the lips (lower lip down,
+upper lip up, funnel: with mouthClose alone, 0.859 of held-out TTS /p b m/ got a closed frame, with
+them out 0.925); jaw, smile and the rest stay the cVAE's. The frame either side gets half a seal so
+the lips do not snap shut. bpy-free.
 """
 from __future__ import annotations
 
@@ -29,6 +31,8 @@ PIECE_S = 60.0         # longer audio is recognized in pieces of this length: bo
 BILABIAL_PHONES = frozenset({"P", "B", "M"})
 EDGE_SEAL = 0.5        # seal on the frame before and after a sealed run
 CLOSE, JAW = FACE_CHANNELS.index("mouthClose"), FACE_CHANNELS.index("jawOpen")
+PARTING = [FACE_CHANNELS.index(c) for c in ("mouthLowerDownLeft", "mouthLowerDownRight", "mouthUpperUpLeft",
+                                            "mouthUpperUpRight", "mouthFunnel")]  # they open the lips whatever the jaw
 
 Segment = tuple[str, int, int]  # phone, first and last recognizer frame (inclusive)
 _LOCK = threading.Lock()        # one decoder per language weight, used by one caller at a time
@@ -83,8 +87,10 @@ def seal_weights(samples: np.ndarray, n_frames: int) -> np.ndarray:
 
 
 def seal_lips(face: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Face rig values with mouthClose raised towards the lips-meet value by `weights` (0: unchanged)."""
+    """Face rig values sealed by `weights` (0: unchanged, 1: lips meet): mouthClose raised towards the
+    lips-meet value, the lip-parting channels scaled by 1 - weight."""
     out = np.array(face, np.float32)
     sealed = np.clip(seal_to_mouth_close(np.ones(len(out)), out[:, JAW]), 0.0, 1.0)
     out[:, CLOSE] = np.maximum(out[:, CLOSE], weights * sealed)
+    out[:, PARTING] *= (1.0 - weights)[:, None]
     return out

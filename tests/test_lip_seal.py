@@ -38,14 +38,17 @@ def test_sealed_frames_close_the_lips_and_leave_the_rest():
     face[:, FACE_CHANNELS.index("jawOpen")] = [0.2, 0.3, 0.4, 0.25, 0.3, 0.2]
     face[:, FACE_CHANNELS.index("mouthSmileLeft")] = face[:, FACE_CHANNELS.index("mouthSmileRight")] = 0.3
     face[:, FACE_CHANNELS.index("mouthStretchLeft")] = 0.1
+    face[:, FACE_CHANNELS.index("mouthLowerDownLeft")] = 0.4  # a lowered lower lip: open whatever mouthClose does
     weights = np.array([0, 0.5, 1, 1, 0.5, 0], np.float32)
     out = lip_seal.seal_lips(face, weights)
     gap, before = metrics.lip_gap(out), metrics.lip_gap(face)
     assert (gap[2:4] < metrics.CLOSED_GAP_M).all() and (before[2:4] > 2 * metrics.CLOSED_GAP_M).all()
     assert (gap[[1, 4]] < before[[1, 4]]).all() and (gap[[1, 4]] > gap[2:4].max()).all()  # half a seal beside
     assert np.array_equal(out[[0, 5]], face[[0, 5]])
-    others = [i for i, c in enumerate(FACE_CHANNELS) if c != "mouthClose"]
-    assert np.array_equal(out[:, others], face[:, others])  # jaw, funnel, smile: the cVAE's
+    lower = FACE_CHANNELS.index("mouthLowerDownLeft")
+    assert np.allclose(out[:, lower], face[:, lower] * (1 - weights))
+    others = [i for i, c in enumerate(FACE_CHANNELS) if c != "mouthClose" and i not in lip_seal.PARTING]
+    assert np.array_equal(out[:, others], face[:, others])  # jaw, smile, stretch: the cVAE's
 
 
 @needs_goforward
