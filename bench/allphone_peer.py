@@ -6,8 +6,8 @@ Pocketsphinx's allphone search (its bundled en-us acoustic model, trained on far
 corpus, with its phone n-gram: core/lip_seal's recognizer, on whose /p b m/ generation seals the lips)
 decodes each clip; the frames whose time falls inside a recognized P, B or M count as "closed", and the
 same frame-level P / R / F1 over speech frames and event share as bench/eval_lipsync.py's closure
-columns are printed: the recognizer alone, without the cVAE. A rule-based lip-sync tool built on such phones
-(Rhubarb Lip Sync works this way) can do no better on closures than this row. On the real English
+columns are printed: the recognizer alone, without the cVAE. A rule-based lip-sync tool built on
+such phones (Rhubarb Lip Sync works this way) can do no better on closures than this row. On the real English
 set the labels come from pocketsphinx's forced alignment with the same acoustic model, which may
 flatter this row there; the TTS set's timings are the synthesizer's own.
 """
@@ -26,7 +26,6 @@ from eval_lipsync import Tally  # noqa: E402
 
 from voice2face.core import features, metrics  # noqa: E402
 from voice2face.core.lip_seal import LANGUAGE_WEIGHT, bilabial_frames, recognize  # noqa: E402
-
 
 
 def score_set(items: list[eval_sets.EvalItem], lw: float) -> Tally:

@@ -4,10 +4,10 @@
 
 Prints, for a 60 s line and for 200 lines of 2-6 s (espeak-ng speech, 48 kHz WAV files):
 CPU seconds (time.process_time, this process, all its threads) per audio second for each stage
-(decode, features, network, Mesh2Rig, phones: the recognizer and the lip seal, curve file, keying) and in total, the same for the
-per-frame baseline (same weights; each frame's 3 windows built from the features, the frequency
-stack run on each window's 64 bins, time stack, LSTM, decoder, full mesh, Mesh2Rig, one frame
-at a time; keys with keyframe_insert), the ratio and the largest difference between the two.
+(decode, features, network, Mesh2Rig, phones: the recognizer and the lip seal, curve file, keying)
+and in total, the same for the per-frame baseline (same weights; each frame's 3 windows built from
+the features, the frequency stack run on each window's 64 bins, time stack, LSTM, decoder, full
+mesh, Mesh2Rig, one frame at a time; keys with keyframe_insert), the ratio and the largest difference between the two.
 Then: peak memory and chunked == unchunked for one hour of audio (fresh processes), and time
 to first result in a fresh Blender (import bpy, register, load the model, one line keyed).
 The baseline runs on the 60 s line and on the first --baseline-lines short lines (it is slow);
@@ -119,8 +119,7 @@ def per_frame_curves(model, samples: np.ndarray, z: np.ndarray, timings: dict):
     timings["network"] = timings.get("network", 0.0) + net
     timings["mesh2rig"] = timings.get("mesh2rig", 0.0) + m2r
     t = time.process_time()
-    seal = lip_seal.seal_weights(samples, n_frames)
-    face = lip_seal.seal_lips(face, seal)
+    face, seal = lip_seal.sealed(face, samples)
     timings["phones"] = timings.get("phones", 0.0) + time.process_time() - t
     return RigCurves(face, tongue, seal)
 

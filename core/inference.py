@@ -106,8 +106,8 @@ def generate_unfolded(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray
     face = model.face_m2r(decode_offsets(model.face, feats, windows, face_z)).clamp(0, 1)
     tongue_off = decode_offsets(model.tongue, feats, windows, torch.zeros(model.tongue.cfg.z_dim))
     tongue = model.tongue_m2r(tongue_off.numpy() * model.tongue_scale)
-    seal = lip_seal.seal_weights(samples, len(face))
-    return RigCurves(lip_seal.seal_lips(face.numpy(), seal), np.clip(tongue, 0, 1), seal)
+    face, seal = lip_seal.sealed(face.numpy(), samples)
+    return RigCurves(face, np.clip(tongue, 0, 1), seal)
 
 
 def _face_z(model: Voice2FaceModel, z: np.ndarray | None) -> np.ndarray:
@@ -255,7 +255,6 @@ def rig_curves(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None
         proj = hidden[1].double().numpy() @ fold.tongue_w + fold.tongue_b
         tongue[lo:hi] = np.clip(_tongue_from_projection(model.tongue_m2r, proj), 0, 1)
         clock.lap("mesh2rig")
-    seal = lip_seal.seal_weights(samples, n_frames)
-    face = lip_seal.seal_lips(face, seal)
+    face, seal = lip_seal.sealed(face, samples)
     clock.lap("phones")
     return RigCurves(face, tongue, seal)

@@ -25,6 +25,7 @@ from .performance import seal_to_mouth_close
 from .pocketsphinx_align import decode_utterance, pcm16
 
 LANGUAGE_WEIGHT = 2.0  # against pocketsphinx's default 6.5: closure F1 0.774 / 0.663 vs 0.627 / 0.500
+                       # (held-out TTS / real English, measured with noise removal still on)
 BEAM = 1e-20
 FRAMES_PER_S = 100     # pocketsphinx's frame rate
 PIECE_S = 60.0         # longer audio is recognized in pieces of this length: bounds the search's memory
@@ -77,6 +78,13 @@ def bilabial_frames(recognized: list[Segment], n_frames: int) -> np.ndarray:
         if phone in BILABIAL_PHONES:
             out |= (t >= first) & (t < last + 1)
     return out
+
+
+def sealed(face: np.ndarray, samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The generated face rig values of `samples` with their seals, and the seal weights (kept so a
+    style's rig correction can be followed by the same seals)."""
+    weights = seal_weights(samples, len(face))
+    return seal_lips(face, weights), weights
 
 
 def seal_weights(samples: np.ndarray, n_frames: int) -> np.ndarray:
