@@ -4,11 +4,12 @@ Why: pocketsphinx's phone recognizer (allphone search with its bundled US-Englis
 phone n-gram, trained on far more speech than our corpus) finds /p b m/ frames better than the
 bundled cVAE's lips (closure F1 0.771 against 0.699 on held-out TTS, 0.650 against 0.595 on real
 English), and sealing the cVAE's curves on the frames it marks beats the cVAE on every set (README
-"Measured"). A seal raises mouthClose to the value at which the rig's lips meet for the frame's own jaw
-(`performance.seal_to_mouth_close`) and takes out the channels that part the lips (lower lip down,
-upper lip up, funnel: with mouthClose alone, 0.859 of held-out TTS /p b m/ got a closed frame, with
-them out 0.925); jaw, smile and the rest stay the cVAE's. The frame either side gets half a seal so
-the lips do not snap shut. bpy-free.
+"Measured"). A seal puts the lips where they meet for the frame's own jaw: mouthClose cancels the jaw's
+opening (`performance.seal_to_mouth_close`), mouthPress closes what is left of the lips' rest gap (as
+the ground truth's /p b m/ press), a jaw opened wider than mouthClose can cancel comes up to that, and
+the channels that part the lips (lower lip down, upper lip up, funnel) are taken out. Smile, stretch
+and the rest stay the cVAE's. The frame either side gets half a seal so the lips do not snap shut.
+bpy-free.
 """
 from __future__ import annotations
 
@@ -21,7 +22,8 @@ import numpy as np
 
 from .audio import SAMPLE_RATE
 from .channels import FACE_CHANNELS, FPS
-from .performance import seal_to_mouth_close
+from .performance import PRESS, seal_to_mouth_close
+from .template_head import CLOSE_SEAL_JAW
 from .pocketsphinx_align import decode_utterance, pcm16
 
 LANGUAGE_WEIGHT = 2.0  # against pocketsphinx's default 6.5: closure F1 0.774 / 0.663 vs 0.627 / 0.500
@@ -31,6 +33,7 @@ FRAMES_PER_S = 100     # pocketsphinx's frame rate
 PIECE_S = 60.0         # longer audio is recognized in pieces of this length: bounds the search's memory
 BILABIAL_PHONES = frozenset({"P", "B", "M"})
 EDGE_SEAL = 0.5        # seal on the frame before and after a sealed run
+PRESS_MEET = 0.8       # mouthPress (both sides) that closes the template head's lips at rest (1.47 mm apart)
 CLOSE, JAW = FACE_CHANNELS.index("mouthClose"), FACE_CHANNELS.index("jawOpen")
 PARTING = [FACE_CHANNELS.index(c) for c in ("mouthLowerDownLeft", "mouthLowerDownRight", "mouthUpperUpLeft",
                                             "mouthUpperUpRight", "mouthFunnel")]  # they open the lips whatever the jaw
@@ -95,10 +98,16 @@ def seal_weights(samples: np.ndarray, n_frames: int) -> np.ndarray:
 
 
 def seal_lips(face: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Face rig values sealed by `weights` (0: unchanged, 1: lips meet): mouthClose raised towards the
-    lips-meet value, the lip-parting channels scaled by 1 - weight."""
+    """Face rig values sealed by `weights` (0: unchanged, 1: lips meet).
+
+    mouthClose cancels jawOpen's opening up to jawOpen = CLOSE_SEAL_JAW, so a wider jaw is brought up to
+    that; it closes only that share of the lips' rest gap, so mouthPress closes the rest (without it, the
+    lips stayed 1-1.5 mm apart on a nearly shut jaw, as most /p b m/ have). Closing channels are raised
+    to the seal's values, never lowered; the lip-parting channels are scaled by 1 - weight."""
     out = np.array(face, np.float32)
-    sealed = np.clip(seal_to_mouth_close(np.ones(len(out)), out[:, JAW]), 0.0, 1.0)
-    out[:, CLOSE] = np.maximum(out[:, CLOSE], weights * sealed)
+    out[:, JAW] -= weights * np.maximum(out[:, JAW] - CLOSE_SEAL_JAW, 0.0)
+    close = np.clip(seal_to_mouth_close(np.ones(len(out)), out[:, JAW]), 0.0, 1.0)
+    out[:, CLOSE] = np.maximum(out[:, CLOSE], weights * close)
+    out[:, PRESS] = np.maximum(out[:, PRESS], (weights * PRESS_MEET * (1.0 - close))[:, None])
     out[:, PARTING] *= (1.0 - weights)[:, None]
     return out

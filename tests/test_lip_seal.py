@@ -47,8 +47,17 @@ def test_sealed_frames_close_the_lips_and_leave_the_rest():
     assert np.array_equal(out[[0, 5]], face[[0, 5]])
     lower = FACE_CHANNELS.index("mouthLowerDownLeft")
     assert np.allclose(out[:, lower], face[:, lower] * (1 - weights))
-    others = [i for i, c in enumerate(FACE_CHANNELS) if c != "mouthClose" and i not in lip_seal.PARTING]
-    assert np.array_equal(out[:, others], face[:, others])  # jaw, smile, stretch: the cVAE's
+    closing = [FACE_CHANNELS.index(c) for c in ("jawOpen", "mouthClose", "mouthPressLeft", "mouthPressRight")]
+    others = [i for i in range(len(FACE_CHANNELS)) if i not in closing and i not in lip_seal.PARTING]
+    assert np.array_equal(out[:, others], face[:, others])  # smile, stretch: the cVAE's
+
+
+@pytest.mark.parametrize("jaw", [0.0, 0.05, 0.1, 0.5, 0.8])
+def test_a_seal_closes_the_lips_whatever_the_jaw(jaw):
+    # most /p b m/ come with a nearly shut jaw, where mouthClose alone left the lips their rest gap apart
+    face = np.zeros((1, len(FACE_CHANNELS)), np.float32)
+    face[0, FACE_CHANNELS.index("jawOpen")] = jaw
+    assert metrics.lip_gap(lip_seal.seal_lips(face, np.ones(1, np.float32)))[0] < 0.5 * metrics.CLOSED_GAP_M
 
 
 @needs_goforward
