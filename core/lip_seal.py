@@ -23,8 +23,8 @@ import numpy as np
 from .audio import SAMPLE_RATE
 from .channels import FACE_CHANNELS, FPS
 from .performance import PRESS, seal_to_mouth_close
-from .template_head import CLOSE_SEAL_JAW
 from .pocketsphinx_align import decode_utterance, pcm16
+from .template_head import CLOSE_SEAL_JAW
 
 LANGUAGE_WEIGHT = 2.0  # against pocketsphinx's default 6.5: closure F1 0.774 / 0.663 vs 0.627 / 0.500
                        # (held-out TTS / real English, measured with noise removal still on)
