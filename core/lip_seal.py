@@ -22,9 +22,9 @@ import numpy as np
 
 from .audio import SAMPLE_RATE
 from .channels import FACE_CHANNELS, FPS
-from .performance import PRESS, seal_to_mouth_close
+from .performance import CLOSE, JAW, PRESS, seal_to_mouth_close
 from .pocketsphinx_align import decode_utterance, pcm16
-from .template_head import CLOSE_SEAL_JAW
+from .template_head import CLOSE_SEAL_JAW, PRESS_SEAL
 
 LANGUAGE_WEIGHT = 2.0  # against pocketsphinx's default 6.5: closure F1 0.774 / 0.663 vs 0.627 / 0.500
                        # (held-out TTS / real English, measured with noise removal still on)
@@ -33,8 +33,6 @@ FRAMES_PER_S = 100     # pocketsphinx's frame rate
 PIECE_S = 60.0         # longer audio is recognized in pieces of this length: bounds the search's memory
 BILABIAL_PHONES = frozenset({"P", "B", "M"})
 EDGE_SEAL = 0.5        # seal on the frame before and after a sealed run
-PRESS_MEET = 0.8       # mouthPress (both sides) that closes the template head's lips at rest (1.47 mm apart)
-CLOSE, JAW = FACE_CHANNELS.index("mouthClose"), FACE_CHANNELS.index("jawOpen")
 PARTING = [FACE_CHANNELS.index(c) for c in ("mouthLowerDownLeft", "mouthLowerDownRight", "mouthUpperUpLeft",
                                             "mouthUpperUpRight", "mouthFunnel")]  # they open the lips whatever the jaw
 
@@ -108,6 +106,6 @@ def seal_lips(face: np.ndarray, weights: np.ndarray) -> np.ndarray:
     out[:, JAW] -= weights * np.maximum(out[:, JAW] - CLOSE_SEAL_JAW, 0.0)
     close = np.clip(seal_to_mouth_close(np.ones(len(out)), out[:, JAW]), 0.0, 1.0)
     out[:, CLOSE] = np.maximum(out[:, CLOSE], weights * close)
-    out[:, PRESS] = np.maximum(out[:, PRESS], (weights * PRESS_MEET * (1.0 - close))[:, None])
+    out[:, PRESS] = np.maximum(out[:, PRESS], (weights * PRESS_SEAL * (1.0 - close))[:, None])
     out[:, PARTING] *= (1.0 - weights)[:, None]
     return out

@@ -18,6 +18,7 @@ MATERIALS: tuple[str, ...] = ("skin", "lip", "mouth", "teeth", "eye", "iris")
 SKIN, LIP, MOUTH, TEETH, EYE, IRIS = range(len(MATERIALS))
 
 CLOSE_SEAL_JAW = 0.5  # mouthClose = 1 seals the lips exactly at this jawOpen (mouthClose = jawOpen / 0.5 below it)
+PRESS_SEAL = 0.8      # mouthPress (both sides) that seals the lips from rest (_REST_GAP apart) without mouthClose
 
 _CENTRE = np.array([0.0, 0.005, 0.0])  # ray origin for the skin surface
 _MOUTH_Z = -0.045
