@@ -1,6 +1,7 @@
 """Lip-sync numbers of a model bundle on the held-out sets (DESIGN.md "How we measure", paper 4.2.1).
 
     python bench/eval_lipsync.py [--bundle DIR] [--preset neutral] [--sets tts,real,queen] [--full] [--untrained]
+                                 [--recognizer phones|english_words]
 
 By default the TTS set is its quick fifth (every sentence once, the five flite voices taking turns:
 about 4 min of audio, under 2 min on 2 cores); --full runs all 300 clips (every voice speaks every
@@ -38,6 +39,7 @@ import eval_sets  # noqa: E402  (also makes `voice2face` importable)
 
 from voice2face.core import channels, metrics  # noqa: E402
 from voice2face.core.inference import Voice2FaceModel, generate  # noqa: E402
+from voice2face.core.lip_seal import RECOGNIZERS  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 BUNDLE_CANDIDATES = (ROOT / "weights_io" / "bundled", ROOT / "data" / "train" / "bundle")
@@ -124,14 +126,15 @@ def untrained_model(seed: int = 0) -> Voice2FaceModel:
         {"neutral": np.zeros(face.cfg.z_dim, np.float32)}).eval()
 
 
-def evaluate_set(model: Voice2FaceModel, z: np.ndarray, items: list[eval_sets.EvalItem]) -> tuple[dict[str, Tally], float]:
+def evaluate_set(model: Voice2FaceModel, z: np.ndarray, items: list[eval_sets.EvalItem],
+                 recognizer: str = "phones") -> tuple[dict[str, Tally], float]:
     """Tallies for rows "model", "ground truth", "all-zero rig"; and seconds spent in generate."""
     rows = {"model": Tally(), "ground truth": Tally(), "all-zero rig": Tally()}
     zero_gap = float(metrics.lip_gap(np.zeros((1, len(channels.FACE_CHANNELS))))[0])
     gen_s = 0.0
     for it in items:
         t0 = time.perf_counter()
-        face = generate(model, it.samples, z).face
+        face = generate(model, it.samples, z, recognizer).face
         gen_s += time.perf_counter() - t0
         gt, _ = eval_sets.ground_truth(it)
         if len(face) != len(gt):
@@ -175,10 +178,11 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--bundle", help="model bundle folder (default: weights_io/bundled, else data/train/bundle)")
     ap.add_argument("--preset", default="neutral", help="style preset of the bundle to generate with")
-    ap.add_argument("--sets", default=",".join(eval_sets.SETS), help="comma-separated, of: " + ",".join(eval_sets.SETS))
+    ap.add_argument("--sets", default=",".join(eval_sets.CHECK_SETS), help="comma-separated, of: " + ",".join(eval_sets.SETS))
     ap.add_argument("--full", action="store_true", help="the whole TTS set (every voice x every sentence)")
     ap.add_argument("--untrained", action="store_true", help="random weights of the bundle architecture "
                                                              "(tests the bench and its speed, not a model)")
+    ap.add_argument("--recognizer", default="phones", choices=RECOGNIZERS, help="whose /p b m/ seal the lips")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     args = ap.parse_args(argv)
     wall = time.perf_counter()
@@ -194,7 +198,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.preset not in model.presets:
         raise SystemExit(f"preset {args.preset!r} is not in the model (it has: {', '.join(sorted(model.presets))})")
     z = model.presets[args.preset]
-    print(f"model: {source}, preset {args.preset}, TTS set {'full' if args.full else 'quick (--full for all)'}")
+    print(f"model: {source}, preset {args.preset}, recognizer {args.recognizer}, TTS set {'full' if args.full else 'quick (--full for all)'}")
     gen_total, audio_total = 0.0, 0.0
     for name in [s.strip() for s in args.sets.split(",") if s.strip()]:
         t0 = time.perf_counter()
@@ -202,7 +206,7 @@ def main(argv: list[str] | None = None) -> None:
         if not args.full:
             items = eval_sets.quick_subset(items)
         load_s = time.perf_counter() - t0
-        rows, gen_s = evaluate_set(model, z, items)
+        rows, gen_s = evaluate_set(model, z, items, args.recognizer)
         gen_total += gen_s
         audio_total += sum(i.duration_s for i in items)
         print_table(name, items, rows)

@@ -2,7 +2,7 @@
 
     python bench/eval_sets.py [--rebuild] [--spot-check]
 
-Three sets, built once and cached under data/eval (gitignored), loaded as `EvalItem`s:
+Four sets, built once and cached under data/eval (gitignored), loaded as `EvalItem`s:
 
 - ``tts``: held-out synthetic speech. A fixed list of sentences (below; written for this set, not
   drawn from the training corpus' grammar) spoken by every flite voice. flite is never used for
@@ -16,6 +16,13 @@ Three sets, built once and cached under data/eval (gitignored), loaded as `EvalI
   (`corpus.real_speaker_held_out`, corpus seed 0), so none of them is ever trained on. Phones are
   pocketsphinx's forced alignment of the game's subtitles (`core/queen.py`, labels cached under
   data/eval/queen-labels): again an aligner's timings, on audio further from the acoustic model.
+- ``langs``: a development set, not a check set: up to LANGS_PER_LANGUAGE gold lines per language
+  (English, German, Spanish, Finnish, French, Italian, Dutch, Portuguese) from the validation split
+  of the training corpus at CORPUS (build it first: `./dev train` builds it before training), drawn
+  with LANGS_SEED, clean and augmented as the corpus made them. Its speakers are the languages,
+  so the F1-by-speaker line reads per language. The validation split is never trained on, but its
+  voices and synthesizers are the corpus', so these figures flatter the model: use them to compare
+  ways of sealing across languages, not as held-out quality.
 
 Ground-truth face curves are not cached: `ground_truth(item)` recomputes them from the phones with
 `performance.perform` (neutral style, the clip's frame loudness), so they follow the current
@@ -308,8 +315,34 @@ def _build_queen(folder: Path, labels: Path) -> list[dict]:
             for c in clips]
 
 
+CORPUS = ROOT / "data" / "train" / "corpus"
+LANGS_PER_LANGUAGE = 24
+LANGS_SEED = 7
+
+
+def _build_langs(folder: Path) -> list[dict]:
+    index = CORPUS / "index.json"
+    if not index.is_file():
+        raise FileNotFoundError(f"the langs set is drawn from the training corpus, and {index} is missing: "
+                                "build the corpus first (./dev train builds it before training)")
+    by_lang: dict[str, list[dict]] = {}
+    for e in json.loads(index.read_text())["utterances"]:
+        if e["quality"] == "gold" and e["split"] == "val":
+            by_lang.setdefault(e["lang"], []).append(e)
+    rng = np.random.default_rng(LANGS_SEED)
+    out = []
+    for lang, entries in sorted(by_lang.items()):
+        for e in rng.permutation(entries)[:LANGS_PER_LANGUAGE]:
+            with np.load(CORPUS / "utt" / f"{e['id']}.npz", allow_pickle=False) as z:
+                phones = [(float(a), float(b), str(p)) for a, b, p in zip(z["phones_start"], z["phones_end"], z["phones"])]
+            samples = audio.load_audio(CORPUS / "utt" / f"{e['id']}.wav")
+            out.append(_save(folder, EvalItem(e["id"], samples, phones, "langs", lang)))
+    return out
+
+
 # ------------------------------------------------------------------------------------ the cache
-SETS = ("tts", "real", "queen")
+SETS = ("tts", "real", "queen", "langs")
+CHECK_SETS = SETS[:3]  # what the targets are measured on; langs is for development
 
 
 def _version(name: str) -> str:
@@ -318,6 +351,9 @@ def _version(name: str) -> str:
         spec = [FLITE_VOICES, SENTENCES, [LEAD_S, TAIL_S, PAUSE_S, DITHER]]
     elif name == "real":
         spec = [REAL_CLIPS, ALIGN_SILPROB]
+    elif name == "langs":
+        index = CORPUS / "index.json"
+        spec = [hashlib.sha1(index.read_bytes()).hexdigest() if index.is_file() else "", LANGS_PER_LANGUAGE, LANGS_SEED]
     else:
         spec = [queen.LABELLER, queen_speakers(), [queen.MIN_S, queen.MAX_S, queen.SPEECH_DBFS, queen.MIN_SOUND_S]]
     return hashlib.sha1(json.dumps({"format": 3, name: spec}).encode()).hexdigest()[:16]
@@ -363,6 +399,8 @@ def build(name: str, cache: Path = CACHE, jobs: int = 2, force: bool = False) ->
         entries = _build_tts(folder, jobs)
     elif name == "real":
         entries = _build_real(folder)
+    elif name == "langs":
+        entries = _build_langs(folder)
     else:
         entries = _build_queen(folder, Path(cache) / "queen-labels")
     write_atomic(index, json.dumps({"version": _version(name), "items": entries}, indent=1).encode())
@@ -454,7 +492,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--silprob", type=float, default=ALIGN_SILPROB, help="aligner silence prior (spot check)")
     ap.add_argument("--jobs", type=int, default=2)
     args = ap.parse_args(argv)
-    for name in SETS:
+    for name in CHECK_SETS:
         folder = build(name, jobs=args.jobs, force=args.rebuild)
         items = load(name)
         print(f"{name}: {len(items)} clips, {sum(i.duration_s for i in items) / 60:.1f} min, "

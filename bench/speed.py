@@ -1,6 +1,7 @@
 """Speed of the whole speech -> keys path, against a straightforward per-frame implementation.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/speed.py [--threads 1] [--baseline-lines 20] [--skip-hour]
+                                               [--lip-seals phones|english_words]
 
 Prints, for a 60 s line and for 200 lines of 2-6 s (espeak-ng speech, 48 kHz WAV files):
 CPU seconds (time.process_time, this process, all its threads) per audio second for each stage
@@ -88,7 +89,7 @@ def make_audio(n_short: int = 200, seed: int = 0) -> tuple[Path, list[Path]]:
 
 # --- the two implementations ------------------------------------------------------------------------
 
-def per_frame_curves(model, samples: np.ndarray, z: np.ndarray, timings: dict):
+def per_frame_curves(model, samples: np.ndarray, z: np.ndarray, timings: dict, recognizer: str = "phones"):
     """The straightforward implementation: one frame at a time, each window from the features."""
     import torch
     from voice2face.core import lip_seal
@@ -119,7 +120,7 @@ def per_frame_curves(model, samples: np.ndarray, z: np.ndarray, timings: dict):
     timings["network"] = timings.get("network", 0.0) + net
     timings["mesh2rig"] = timings.get("mesh2rig", 0.0) + m2r
     t = time.process_time()
-    face, seal = lip_seal.sealed(face, samples)
+    face, seal = lip_seal.sealed(face, samples, recognizer)
     timings["phones"] = timings.get("phones", 0.0) + time.process_time() - t
     return RigCurves(face, tongue, seal)
 
@@ -168,7 +169,7 @@ class Keyer:
 
 # --- measuring -----------------------------------------------------------------------------------------
 
-def run_set(model, z, paths, keyer, baseline_paths, fp: str) -> dict:
+def run_set(model, z, paths, keyer, baseline_paths, fp: str, recognizer: str = "phones") -> dict:
     from voice2face.core import audio, batch, channels
     from voice2face.core.inference import rig_curves
     fast = {s: 0.0 for s in STAGES}
@@ -183,10 +184,10 @@ def run_set(model, z, paths, keyer, baseline_paths, fp: str) -> dict:
         fast["decode"] += dec
         seconds = len(x) / audio.SAMPLE_RATE
         audio_s += seconds
-        c = rig_curves(model, x, z, timings=fast)
+        c = rig_curves(model, x, z, timings=fast, recognizer=recognizer)
         t = time.process_time()
         values = np.concatenate([c.face, c.tongue], 1)
-        doc = batch.curve_document(p.stem, 30, names, values, str(p), seconds, fp, "neutral")
+        doc = batch.curve_document(p.stem, 30, names, values, str(p), seconds, fp, "neutral", recognizer)
         batch.dumps_curves(doc)
         fast["curves"] += time.process_time() - t
         t = time.process_time()
@@ -196,7 +197,7 @@ def run_set(model, z, paths, keyer, baseline_paths, fp: str) -> dict:
             base["decode"] += dec
             base["curves"] += fast["curves"] / (i + 1)  # same code in both: its running mean
             base_audio_s += seconds
-            b = per_frame_curves(model, x, z, base)
+            b = per_frame_curves(model, x, z, base, recognizer)
             bvals = np.concatenate([b.face, b.tongue], 1)
             max_diff = max(max_diff, float(np.abs(bvals - values).max()))
             t = time.process_time()
@@ -328,6 +329,7 @@ def main(argv=None) -> int:
     ap.add_argument("--baseline-lines", type=int, default=20, help="short lines the slow baseline runs on")
     ap.add_argument("--short-lines", type=int, default=200)
     ap.add_argument("--skip-hour", action="store_true")
+    ap.add_argument("--lip-seals", default="phones", choices=("phones", "english_words"), help="whose p, b, m seal the lips")
     args = ap.parse_args(argv)
     os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="v2f-bench-blender-"))
     import torch
@@ -345,16 +347,18 @@ def main(argv=None) -> int:
     run_set(model, z, shorts[:2], keyer, set(), fp)
     keyer = Keyer()
     log("bench: 60 s line ...")
-    results = {"60 s line": run_set(model, z, [long_path], keyer, {long_path}, fp)}
+    results = {"60 s line": run_set(model, z, [long_path], keyer, {long_path}, fp, args.lip_seals)}
     keyer = Keyer()
     log(f"bench: {len(shorts)} short lines ...")
-    results[f"{len(shorts)} lines 2-6 s"] = run_set(model, z, shorts, keyer, set(shorts[: args.baseline_lines]), fp)
+    results[f"{len(shorts)} lines 2-6 s"] = run_set(model, z, shorts, keyer, set(shorts[: args.baseline_lines]), fp,
+                                                    args.lip_seals)
     peak_bench = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     hour = None if args.skip_hour else (log("bench: one hour, chunked and unchunked ...") or hour_check(long_path, args.threads))
     log("bench: fresh Blender ...")
     first = first_result(args.threads)
 
-    print(f"\nVoice2Face speed — model {BUNDLED.relative_to(ROOT)} (sha1 {fp}), torch threads {args.threads}, "
+    print(f"\nVoice2Face speed — model {BUNDLED.relative_to(ROOT)} (sha1 {fp}), lip seals {args.lip_seals}, "
+          f"torch threads {args.threads}, "
           f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, {os.cpu_count()} cores ({cpu_name()})")
     print("CPU seconds per audio second (time.process_time):\n")
     print_table(results)

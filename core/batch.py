@@ -8,17 +8,18 @@ Curve file (`<out>/curves/<line id>.json`, one per line; see docs/curve_format.m
 
     {"format": "voice2face-curves", "version": 1, "line": "<line id>", "fps": 30,
      "frame_count": n, "channels": ["jawOpen", ...], "values": [[v_ch0, v_ch1, ...], ...],
-     "audio": {"path": "<as given>", "seconds": s}, "model": "<bundle sha1>", "preset": "<name>"}
+     "audio": {"path": "<as given>", "seconds": s}, "model": "<bundle sha1>", "preset": "<name>",
+     "lip_seals": "phones" | "english_words"}
 
 `values[t][c]` is channel `channels[c]` at time t / fps seconds from the start of the audio,
 rounded to 6 decimals (rig values are in [0, 1]; jawOpen 1 = the jaw bone at JAW_MAX_ANGLE).
-The file is a pure function of the audio, the model and the preset: the same line gives the
+The file is a pure function of the audio, the model, the preset and the lip seals: the same line gives the
 same bytes whatever the number of workers or shards.
 
 Resume ledger: `<out>/ledger/<shard>.jsonl`, one JSON object per finished line, appended by the
 process that made it (so concurrent workers and cluster jobs never write the same file). A line
-is skipped when an entry has the same audio (size and mtime, or else sha1), model, preset and
-the curve file still exists.
+is skipped when an entry has the same audio (size and mtime, or else sha1), model, preset, lip
+seals and the curve file still exists.
 """
 from __future__ import annotations
 
@@ -205,14 +206,15 @@ def curve_filename(line_id: str) -> str:
 
 
 def curve_document(line: str, fps: float, channels: Sequence[str], values: np.ndarray, audio_path: str,
-                   seconds: float, model: str, preset: str) -> dict:
+                   seconds: float, model: str, preset: str, lip_seals: str = "phones") -> dict:
     values = np.asarray(values, np.float64)
     if values.shape[1:] != (len(channels),):
         raise ValueError(f"values {values.shape} do not match {len(channels)} channels")
     rows = np.round(values, DECIMALS) + 0.0  # + 0.0 turns -0.0 into 0.0
     return {"format": FORMAT, "version": VERSION, "line": line, "fps": fps, "frame_count": int(len(values)),
             "channels": list(channels), "values": rows.tolist(),
-            "audio": {"path": audio_path, "seconds": round(float(seconds), 6)}, "model": model, "preset": preset}
+            "audio": {"path": audio_path, "seconds": round(float(seconds), 6)}, "model": model, "preset": preset,
+            "lip_seals": lip_seals}
 
 
 def dumps_curves(doc: dict) -> bytes:
@@ -302,9 +304,11 @@ class Ledger:
                     if prev is None or e.get("time", 0) >= prev.get("time", 0):
                         self.entries[e["line"]] = e
 
-    def is_done(self, line: Line, model: str, preset: str, preset_z: str) -> bool:
+    def is_done(self, line: Line, model: str, preset: str, preset_z: str, lip_seals: str = "phones") -> bool:
         e = self.entries.get(line.id)
         if e is None or e.get("model") != model or e.get("preset") != preset or e.get("preset_z") != preset_z:
+            return False
+        if e.get("lip_seals", "phones") != lip_seals:  # entries from before the choice existed were phones
             return False
         if not (self.out / e.get("curves", "")).is_file():
             return False
@@ -456,7 +460,7 @@ def curve_path(out: Path, line_id: str) -> Path:
 
 
 def generate_line(line: Line, model, style, preset: str, model_fp: str, out: Path, ledger: Ledger,
-                  max_seconds: float = MAX_LINE_SECONDS) -> tuple[float, Problem | None]:
+                  max_seconds: float = MAX_LINE_SECONDS, lip_seals: str = "phones") -> tuple[float, Problem | None]:
     """Audio -> curve file + ledger entry. Returns (audio seconds, None) or (0, the problem).
 
     Any error is caught and returned: a bad file never stops the batch.
@@ -469,16 +473,15 @@ def generate_line(line: Line, model, style, preset: str, model_fp: str, out: Pat
     try:
         samples = load_audio(line.audio, max_seconds=max_seconds)
         stamp = audio_stamp(line.audio)
-        curves = rig_curves(model, samples, style.z)
+        curves = rig_curves(model, samples, style.z, recognizer=lip_seals)
         seconds = len(samples) / SAMPLE_RATE
         fps = int(channels.FPS) if float(channels.FPS).is_integer() else channels.FPS
         doc = curve_document(line.id, fps, channels.FACE_CHANNELS + channels.TONGUE_CHANNELS,
                              np.concatenate([style.face_output(curves), curves.tongue], 1), str(line.audio),
-                             seconds, model_fp,
-                             preset)
+                             seconds, model_fp, preset, lip_seals)
         path = curve_path(out, line.id)
         data = write_curves(path, doc)
-        ledger.add({"line": line.id, "audio": stamp, "model": model_fp, "preset": preset,
+        ledger.add({"line": line.id, "audio": stamp, "model": model_fp, "preset": preset, "lip_seals": lip_seals,
                     "preset_z": style_fingerprint(style), "curves": path.relative_to(out).as_posix(),
                     "curves_sha1": hashlib.sha1(data).hexdigest(), "seconds": seconds})
         return seconds, None

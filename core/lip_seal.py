@@ -9,12 +9,20 @@ opening (`performance.seal_to_mouth_close`), mouthPress closes what is left of t
 the ground truth's /p b m/ press), a jaw opened wider than mouthClose can cancel comes up to that, and
 the channels that part the lips (lower lip down, upper lip up, funnel) are taken out. Smile, stretch
 and the rest stay the cVAE's. The frame either side gets half a seal so the lips do not snap shut.
+
+Two recognizers (`RECOGNIZERS`): "phones", the phone search above, for any language; and "english_words"
+for English dialogue: pocketsphinx's word search with its en-us language model, the words then
+force-aligned for their phones. On English it seals more /p b m/ at the right time (closure F1 on
+held-out TTS 0.822 against 0.793, real English 0.783 against 0.639), but it costs about 1 CPU s per audio
+s against 0.13 for the phone search measured alongside, and on speech in other languages it is no
+better (README "Measured"), so it is the user's choice, not the default.
 bpy-free.
 """
 from __future__ import annotations
 
 import functools
 import os
+import re
 import tempfile
 import threading
 
@@ -23,7 +31,7 @@ import numpy as np
 from .audio import SAMPLE_RATE
 from .channels import FACE_CHANNELS, FPS
 from .performance import CLOSE, JAW, PRESS, seal_to_mouth_close
-from .pocketsphinx_align import decode_utterance, pcm16
+from .pocketsphinx_align import align_pocketsphinx, decode_utterance, pcm16
 from .template_head import CLOSE_SEAL_JAW, PRESS_SEAL
 
 LANGUAGE_WEIGHT = 2.0  # against pocketsphinx's default 6.5: closure F1 0.774 / 0.663 vs 0.627 / 0.500
@@ -36,12 +44,12 @@ EDGE_SEAL = 0.5        # seal on the frame before and after a sealed run
 PARTING = [FACE_CHANNELS.index(c) for c in ("mouthLowerDownLeft", "mouthLowerDownRight", "mouthUpperUpLeft",
                                             "mouthUpperUpRight", "mouthFunnel")]  # they open the lips whatever the jaw
 
+RECOGNIZERS = ("phones", "english_words")
 Segment = tuple[str, int, int]  # phone, first and last recognizer frame (inclusive)
 _LOCK = threading.Lock()        # one decoder per language weight, used by one caller at a time
 
 
-@functools.cache
-def _decoder(language_weight: float):
+def _new_decoder(**search):
     """The acoustic model's own front-end settings but for its noise removal, whose noise estimate carries
     over from one utterance to the next: with it, a clip's phones depended on the clip decoded before."""
     from pocketsphinx import Decoder, get_model_path
@@ -53,8 +61,23 @@ def _decoder(language_weight: float):
         path = os.path.join(tmp, "feat.params")
         with open(path, "w", encoding="ascii") as f:
             f.writelines(params + ["-remove_noise no\n"])
-        return Decoder(allphone=os.path.join(models, "en-us", "en-us-phone.lm.bin"), featparams=path,
-                       lw=language_weight, beam=BEAM, pbeam=BEAM, loglevel="FATAL", samprate=SAMPLE_RATE)
+        return Decoder(featparams=path, loglevel="FATAL", samprate=SAMPLE_RATE, **search)
+
+
+@functools.cache
+def _decoder(language_weight: float):
+    """The phone search (allphone, the en-us phone n-gram)."""
+    from pocketsphinx import get_model_path
+
+    phone_lm = os.path.join(get_model_path(), "en-us", "en-us-phone.lm.bin")
+    return _new_decoder(allphone=phone_lm, lw=language_weight, beam=BEAM, pbeam=BEAM)
+
+
+@functools.cache
+def _word_decoder():
+    """The word search with pocketsphinx's default en-us language model, dictionary and beams (narrower
+    beams, 1e-30 / 1e-20, ran 6x faster but heard English /p b m/ barely better than the phone search)."""
+    return _new_decoder()
 
 
 def recognize(samples: np.ndarray, language_weight: float = LANGUAGE_WEIGHT) -> list[Segment]:
@@ -71,6 +94,30 @@ def recognize(samples: np.ndarray, language_weight: float = LANGUAGE_WEIGHT) -> 
     return out
 
 
+def recognize_words(samples: np.ndarray) -> list[Segment]:
+    """The phones of the words the word search hears in 16 kHz mono English speech, force-aligned, as
+    (phone, first frame, last frame) at 100 fps; pauses are PAU. Long audio goes in PIECE_S pieces."""
+    piece = int(PIECE_S * SAMPLE_RATE)
+    out: list[Segment] = []
+    for lo in range(0, max(len(samples), 1), piece):
+        part = samples[lo:lo + piece]
+        with _LOCK:
+            decoder = _word_decoder()
+            decode_utterance(decoder, pcm16(part))
+            words = [re.sub(r"\(\d+\)$", "", s.word) for s in decoder.seg()]
+        words = [w for w in words if not w.startswith(("<", "["))]  # <s>, <sil>, [NOISE]: not words
+        if not words:
+            continue
+        try:
+            phones, _ = align_pocketsphinx(part, " ".join(words))
+        except RuntimeError:  # the aligner found no path for the search's own words: no seals here
+            continue
+        first = lo * FRAMES_PER_S // SAMPLE_RATE
+        out += [(p.upper(), first + round(s * FRAMES_PER_S), first + round(e * FRAMES_PER_S) - 1)
+                for s, e, p in phones]
+    return out
+
+
 def bilabial_frames(recognized: list[Segment], n_frames: int) -> np.ndarray:
     """Animation frames (at FPS) whose time lies inside a recognized P, B or M."""
     t = np.arange(n_frames) / FPS * FRAMES_PER_S
@@ -81,16 +128,19 @@ def bilabial_frames(recognized: list[Segment], n_frames: int) -> np.ndarray:
     return out
 
 
-def sealed(face: np.ndarray, samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def sealed(face: np.ndarray, samples: np.ndarray, recognizer: str = "phones") -> tuple[np.ndarray, np.ndarray]:
     """The generated face rig values of `samples` with their seals, and the seal weights (kept so a
     style's rig correction can be followed by the same seals)."""
-    weights = seal_weights(samples, len(face))
+    weights = seal_weights(samples, len(face), recognizer)
     return seal_lips(face, weights), weights
 
 
-def seal_weights(samples: np.ndarray, n_frames: int) -> np.ndarray:
+def seal_weights(samples: np.ndarray, n_frames: int, recognizer: str = "phones") -> np.ndarray:
     """(n_frames,) how far to seal each frame: 1 inside a recognized /p b m/, EDGE_SEAL next to one, else 0."""
-    inside = bilabial_frames(recognize(samples), n_frames).astype(np.float32)
+    if recognizer not in RECOGNIZERS:
+        raise ValueError(f"unknown recognizer {recognizer!r}: use one of {', '.join(RECOGNIZERS)}")
+    segments = recognize(samples) if recognizer == "phones" else recognize_words(samples)
+    inside = bilabial_frames(segments, n_frames).astype(np.float32)
     edges = np.maximum(np.r_[inside[1:], 0.0], np.r_[0.0, inside[:-1]]) * EDGE_SEAL
     return np.maximum(inside, edges).astype(np.float32)
 

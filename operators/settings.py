@@ -130,6 +130,12 @@ class VOICE2FACE_PG_settings(bpy.types.PropertyGroup):
                                description="Mix of the two styles in latent space: 0 = Style, 1 = Blend With")
     intensity: FloatProperty(name="Intensity", default=1.0, min=0.0, max=2.0, subtype="FACTOR",
                              description="Scale of the generated motion around the rest pose (1 = as generated)")
+    lip_seals: EnumProperty(
+        name="Lip Seals", default="PHONES",
+        items=[("PHONES", "Any Language", "Seal the lips where a phone recognizer hears p, b or m: fast, any language"),
+               ("ENGLISH_WORDS", "English", "Seal the lips on the p, b and m of the English words a word recognizer "
+                                            "hears: better closures on English, about 1 CPU second per audio second")],
+        description="Which recognizer's p, b and m press the lips together")
     scene_presets: CollectionProperty(type=VOICE2FACE_PG_style_preset)
     active_preset: IntProperty(name="Active Preset", default=0)
     references: CollectionProperty(type=VOICE2FACE_PG_reference)

@@ -23,6 +23,7 @@ class VOICE2FACE_PT_main(bpy.types.Panel):
         col = layout.column(align=True)
         col.prop(settings, "bundle_dir")
         col.prop(settings, "style_preset")
+        col.prop(settings, "lip_seals")
         col = layout.column(align=True)
         col.prop(settings, "head")
         col.prop(settings, "tongue")

@@ -59,6 +59,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--target", default="", help="head mesh object for lines without a target "
                     "(default: the scene's head; the template head is added if there is none)")
     ap.add_argument("--preset", default="neutral", help="style preset for lines without one (default neutral)")
+    ap.add_argument("--lip-seals", default="phones", choices=("phones", "english_words"),
+                    help="whose p, b, m seal the lips: a phone recognizer, any language (default), or the words of "
+                         "an English word recognizer (better closures on English, about 1 CPU s per audio s)")
     ap.add_argument("--model", default="", help="model bundle folder (default: the bundled model)")
     ap.add_argument("--workers", type=int, default=1, help="processes on this machine (default 1)")
     ap.add_argument("--shard", default="", help="i/N: process only shard i of N (0-based), for cluster arrays")
@@ -192,7 +195,7 @@ def main(argv: list[str]) -> int:
         style = style_of(preset)
         if isinstance(style, LookupError):
             summary.problems.append(batch.Problem(ln.id, ln.source or str(ln.audio), str(style)))
-        elif ledger.is_done(ln, model_fp, preset, batch.style_fingerprint(style)):
+        elif ledger.is_done(ln, model_fp, preset, batch.style_fingerprint(style), args.lip_seals):
             summary.skipped.append(ln.id)
         else:
             todo.append(ln)
@@ -207,7 +210,7 @@ def main(argv: list[str]) -> int:
         for ln in todo:
             preset = ln.preset or args.preset
             seconds, problem = batch.generate_line(ln, model, style_of(preset), preset, model_fp, args.out, ledger,
-                                                   args.max_minutes * 60)
+                                                   args.max_minutes * 60, args.lip_seals)
             ev = {"line": ln.id, "status": "ok", "seconds": seconds} if problem is None else \
                 {"line": ln.id, "status": "failed", "where": problem.where, "message": problem.message}
             if events is not None:

@@ -140,6 +140,24 @@ def test_keys_cover_the_trimmed_strip_at_the_scene_rate_and_match_the_model(scen
     assert scene.voice2face.rig.animation_data.action == action
 
 
+def test_english_lip_seals_key_what_the_english_recognizer_seals(scene):
+    from voice2face.core.audio import load_audio
+    from voice2face.core.inference import generate as model_generate
+    from voice2face.core.retime import curves_at_times
+    from voice2face.weights_io.bundle import cached_bundle
+    scene.render.fps = 30
+    head = add_head()
+    add_strip(scene, SAMPLE, start=1)
+    scene.voice2face.lip_seals = "ENGLISH_WORDS"
+    assert generate(head) == {"FINISHED"}
+    frames, values = face_rig_from_keys(head, scene.voice2face.rig)
+    model = cached_bundle()
+    curves = model_generate(model, load_audio(SAMPLE), model.presets["neutral"], "english_words")
+    assert np.abs(values - curves_at_times(curves.face, (frames - 1) / 30)).max() < 1e-4
+    phones = model_generate(model, load_audio(SAMPLE), model.presets["neutral"])
+    assert not np.array_equal(curves.seal, phones.seal)  # the choice did reach the seals
+
+
 def test_lips_come_together_on_bilabials_and_open_on_vowels(scene):
     """Read back from the keys: each /p b m/ pulls the lips far closer than the vowels around it.
 

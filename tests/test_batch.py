@@ -135,7 +135,7 @@ def test_folder_with_a_bad_file_then_resume(job):
     assert sorted(files) == ["act1%2Fhello.json", "bye.json"]
     doc = batch.read_curves(out / "curves" / "bye.json")
     assert doc["line"] == "bye" and doc["fps"] == 30 and doc["frame_count"] == 45
-    assert doc["channels"][0] == "jawOpen" and abs(doc["audio"]["seconds"] - 1.5) < 1e-6
+    assert doc["channels"][0] == "jawOpen" and abs(doc["audio"]["seconds"] - 1.5) < 1e-6 and doc["lip_seals"] == "phones"
     summary = json.loads((out / "summary.json").read_text())
     assert summary["failed"][0]["line"] == "broken" and sorted(summary["done"]) == ["act1/hello", "bye"]
     check_blend(out / "lines.blend", {"V2F_act1/hello": 30, "V2F_bye": 45})
@@ -147,6 +147,9 @@ def test_folder_with_a_bad_file_then_resume(job):
     os.utime(job / "in" / "bye.wav", ns=(1, 1))  # touched, same bytes: still skipped (sha1)
     r3 = run_batch(job / "in", "--out", out, "--model", job / "bundle", "--no-blend")
     assert r3.returncode == 0 and "0 generated, 2 skipped" in r3.stdout and " 0 failed" in r3.stdout, r3.stdout + r3.stderr
+    r4 = run_batch(job / "in", "--out", out, "--model", job / "bundle", "--no-blend", "--lip-seals", "english_words")
+    assert r4.returncode == 0 and "2 generated, 0 skipped" in r4.stdout, r4.stdout + r4.stderr  # other seals: redone
+    assert batch.read_curves(out / "curves" / "bye.json")["lip_seals"] == "english_words"
 
 
 def check_blend(path, want_frames):

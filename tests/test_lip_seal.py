@@ -96,3 +96,29 @@ def test_generation_seals_the_recognized_frames_even_after_a_style_correction(ti
     styled = StyleChoice(np.zeros(4, np.float32), 1.0, "test", shut_off).face_output(curves)
     assert (metrics.lip_gap(styled)[sealed] < metrics.CLOSED_GAP_M).all()
     assert (styled[~(curves.seal > 0), FACE_CHANNELS.index("mouthClose")] == 0).all()  # the correction did apply
+
+
+@needs_goforward
+def test_the_english_word_recognizer_seals_the_m_of_meters():
+    # "go forward ten meters": the phone search hears no M here; the words, aligned, put it where the
+    # transcript's forced alignment does (1.53-1.59 s)
+    samples = eval_sets.read_clip(eval_sets.PS_DATA / "goforward.raw")
+    bilabials = [(first, last) for p, first, last in lip_seal.recognize_words(samples) if p in lip_seal.BILABIAL_PHONES]
+    assert len(bilabials) == 1 and abs(bilabials[0][0] - 153) <= 2 and abs(bilabials[0][1] - 158) <= 2
+    weights = lip_seal.seal_weights(samples, 90, "english_words")
+    assert np.flatnonzero(weights == 1).tolist() == [46, 47]  # 30 fps frames at 1.533 and 1.567 s
+
+
+def test_an_unknown_recognizer_is_refused():
+    with pytest.raises(ValueError, match="english_words"):
+        lip_seal.seal_weights(np.zeros(16000, np.float32), 30, "klingon")
+
+
+@needs_goforward
+def test_generation_seals_with_the_chosen_recognizer(tiny_model):
+    from voice2face.core.inference import generate
+
+    samples = eval_sets.read_clip(eval_sets.PS_DATA / "goforward.raw")
+    curves = generate(tiny_model, samples, recognizer="english_words")
+    assert np.array_equal(curves.seal, lip_seal.seal_weights(samples, len(curves.face), "english_words"))
+    assert (metrics.lip_gap(curves.face)[curves.seal == 1] < metrics.CLOSED_GAP_M).all()
