@@ -46,7 +46,7 @@ PARTING = [FACE_CHANNELS.index(c) for c in ("mouthLowerDownLeft", "mouthLowerDow
 
 RECOGNIZERS = ("phones", "english_words")
 Segment = tuple[str, int, int]  # phone, first and last recognizer frame (inclusive)
-_LOCK = threading.Lock()        # one decoder per language weight, used by one caller at a time
+_LOCK = threading.Lock()        # the cached decoders, each used by one caller at a time
 
 
 def _new_decoder(**search):

@@ -1,6 +1,6 @@
 """Demo: the template head speaks the bundled sample line.
 
-    ./dev demo [--out out/demo] [--fps 24] [--presets neutral,smiling]
+    ./dev demo [--out out/demo] [--fps 24] [--presets neutral,smiling] [--lip-seals ENGLISH_WORDS]
     blender --background --python scripts/demo.py -- [--out out/demo] [--fps 24]
 
 Builds a scene with the template head, adds samples/sample_line.wav as a sound strip, runs
@@ -37,6 +37,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "demo")
     ap.add_argument("--fps", type=int, default=24, help="scene frame rate (the model runs at 30 and is retimed)")
     ap.add_argument("--presets", default="", help="two style presets to render side by side, e.g. neutral,smiling")
+    ap.add_argument("--lip-seals", default="PHONES", choices=("PHONES", "ENGLISH_WORDS"),
+                    help="the sidebar's Lip Seals: PHONES (Any Language, the default) or ENGLISH_WORDS (English)")
     args = ap.parse_args(argv)
     compare = [p for p in args.presets.split(",") if p]
     if compare and len(compare) != 2:
@@ -57,6 +59,7 @@ def main(argv: list[str]) -> int:
     start = 1
     strip = se.strips.new_sound("sample_line", str(SAMPLE), 1, start)
     se.active_strip = strip
+    scene.voice2face.lip_seals = args.lip_seals
     scene.frame_start, scene.frame_end = strip.frame_final_start, strip.frame_final_end - 1
     with bpy.context.temp_override(object=head, active_object=head, selected_objects=[head]):
         bpy.ops.voice2face.generate_lipsync()
