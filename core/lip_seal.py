@@ -96,7 +96,8 @@ def recognize(samples: np.ndarray, language_weight: float = LANGUAGE_WEIGHT) -> 
 
 def recognize_words(samples: np.ndarray) -> list[Segment]:
     """The phones of the words the word search hears in 16 kHz mono English speech, force-aligned, as
-    (phone, first frame, last frame) at 100 fps; pauses are PAU. Long audio goes in PIECE_S pieces."""
+    (phone, first frame, last frame) at 100 fps; pauses are PAU. Long audio goes in PIECE_S pieces; a piece
+    whose words the aligner cannot place gets the phone search's phones instead of no seals."""
     piece = int(PIECE_S * SAMPLE_RATE)
     out: list[Segment] = []
     for lo in range(0, max(len(samples), 1), piece):
@@ -108,11 +109,12 @@ def recognize_words(samples: np.ndarray) -> list[Segment]:
         words = [w for w in words if not w.startswith(("<", "["))]  # <s>, <sil>, [NOISE]: not words
         if not words:
             continue
+        first = lo * FRAMES_PER_S // SAMPLE_RATE
         try:
             phones, _ = align_pocketsphinx(part, " ".join(words))
-        except RuntimeError:  # the aligner found no path for the search's own words: no seals here
+        except RuntimeError:
+            out += [(phone, first + start, first + end) for phone, start, end in recognize(part)]
             continue
-        first = lo * FRAMES_PER_S // SAMPLE_RATE
         out += [(p.upper(), first + round(s * FRAMES_PER_S), first + round(e * FRAMES_PER_S) - 1)
                 for s, e, p in phones]
     return out

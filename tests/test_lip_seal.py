@@ -109,6 +109,16 @@ def test_the_english_word_recognizer_seals_the_m_of_meters():
     assert np.flatnonzero(weights == 1).tolist() == [46, 47]  # 30 fps frames at 1.533 and 1.567 s
 
 
+@needs_goforward
+def test_words_the_aligner_cannot_place_fall_back_to_the_phone_search(monkeypatch):
+    samples = eval_sets.read_clip(eval_sets.PS_DATA / "goforward.raw")
+
+    def cannot_align(*args):
+        raise RuntimeError("no path")
+    monkeypatch.setattr(lip_seal, "align_pocketsphinx", cannot_align)
+    assert lip_seal.recognize_words(samples) == lip_seal.recognize(samples)
+
+
 def test_an_unknown_recognizer_is_refused():
     with pytest.raises(ValueError, match="english_words"):
         lip_seal.seal_weights(np.zeros(16000, np.float32), 30, "klingon")
