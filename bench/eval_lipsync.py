@@ -1,7 +1,7 @@
 """Lip-sync numbers of a model bundle on the held-out sets (DESIGN.md "How we measure", paper 4.2.1).
 
     python bench/eval_lipsync.py [--bundle DIR] [--preset neutral] [--sets tts,real,queen] [--full] [--untrained]
-                                 [--recognizer phones|english_words]
+                                 [--lip-seals phones|english_words]
 
 By default the TTS set is its quick fifth (every sentence once, the five flite voices taking turns:
 about 4 min of audio, under 2 min on 2 cores); --full runs all 300 clips (every voice speaks every
@@ -182,7 +182,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--full", action="store_true", help="the whole TTS set (every voice x every sentence)")
     ap.add_argument("--untrained", action="store_true", help="random weights of the bundle architecture "
                                                              "(tests the bench and its speed, not a model)")
-    ap.add_argument("--recognizer", default="phones", choices=RECOGNIZERS, help="whose /p b m/ seal the lips")
+    ap.add_argument("--lip-seals", default="phones", choices=RECOGNIZERS, help="whose /p b m/ seal the lips")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     args = ap.parse_args(argv)
     wall = time.perf_counter()
@@ -198,7 +198,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.preset not in model.presets:
         raise SystemExit(f"preset {args.preset!r} is not in the model (it has: {', '.join(sorted(model.presets))})")
     z = model.presets[args.preset]
-    print(f"model: {source}, preset {args.preset}, recognizer {args.recognizer}, TTS set {'full' if args.full else 'quick (--full for all)'}")
+    print(f"model: {source}, preset {args.preset}, lip seals {args.lip_seals}, "
+          f"TTS set {'full' if args.full else 'quick (--full for all)'}")
     gen_total, audio_total = 0.0, 0.0
     for name in [s.strip() for s in args.sets.split(",") if s.strip()]:
         t0 = time.perf_counter()
@@ -206,7 +207,7 @@ def main(argv: list[str] | None = None) -> None:
         if not args.full:
             items = eval_sets.quick_subset(items)
         load_s = time.perf_counter() - t0
-        rows, gen_s = evaluate_set(model, z, items, args.recognizer)
+        rows, gen_s = evaluate_set(model, z, items, args.lip_seals)
         gen_total += gen_s
         audio_total += sum(i.duration_s for i in items)
         print_table(name, items, rows)
