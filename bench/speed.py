@@ -324,12 +324,13 @@ def print_table(results: dict) -> None:
 
 
 def main(argv=None) -> int:
+    from voice2face.core.lip_seal import RECOGNIZERS
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (CPU time counts all of them)")
     ap.add_argument("--baseline-lines", type=int, default=20, help="short lines the slow baseline runs on")
     ap.add_argument("--short-lines", type=int, default=200)
     ap.add_argument("--skip-hour", action="store_true")
-    ap.add_argument("--lip-seals", default="phones", choices=("phones", "english_words"), help="whose p, b, m seal the lips")
+    ap.add_argument("--lip-seals", default="phones", choices=RECOGNIZERS, help="whose p, b, m seal the lips")
     args = ap.parse_args(argv)
     os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="v2f-bench-blender-"))
     import torch

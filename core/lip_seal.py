@@ -1,4 +1,4 @@
-"""Lip seals where a phone recognizer hears /p b m/: the lips meet on those frames, whatever the cVAE made.
+"""Lip seals where a recognizer hears /p b m/: the lips meet on those frames, whatever the cVAE made.
 
 Why: pocketsphinx's phone recognizer (allphone search with its bundled US-English acoustic model and
 phone n-gram, trained on far more speech than our corpus) finds /p b m/ frames better than the
@@ -96,7 +96,7 @@ def recognize(samples: np.ndarray, language_weight: float = LANGUAGE_WEIGHT) -> 
 
 def recognize_words(samples: np.ndarray) -> list[Segment]:
     """The phones of the words the word search hears in 16 kHz mono English speech, force-aligned, as
-    (phone, first frame, last frame) at 100 fps; pauses are PAU. Long audio goes in PIECE_S pieces; a piece
+    (phone, first frame, last frame) at 100 fps; pauses PAU (SIL). Long audio goes in PIECE_S pieces; a piece
     whose words the aligner cannot place gets the phone search's phones instead of no seals."""
     piece = int(PIECE_S * SAMPLE_RATE)
     out: list[Segment] = []
