@@ -1,7 +1,7 @@
 """Lip-sync numbers of a model bundle on the held-out sets (DESIGN.md "How we measure", paper 4.2.1).
 
     python bench/eval_lipsync.py [--bundle DIR] [--preset neutral] [--sets tts,real,queen] [--full] [--untrained]
-                                 [--lip-seals phones|english_words]
+                                 [--lip-seals phones|english_words] [--transcripts]
 
 By default the TTS set is its quick fifth (every sentence once, the five flite voices taking turns:
 about 4 min of audio, under 2 min on 2 cores); --full runs all 300 clips (every voice speaks every
@@ -39,7 +39,7 @@ import eval_sets  # noqa: E402  (also makes `voice2face` importable)
 
 from voice2face.core import channels, metrics  # noqa: E402
 from voice2face.core.inference import Voice2FaceModel, generate  # noqa: E402
-from voice2face.core.lip_seal import RECOGNIZERS  # noqa: E402
+from voice2face.core.lip_seal import RECOGNIZERS, TranscriptError  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 BUNDLE_CANDIDATES = (ROOT / "weights_io" / "bundled", ROOT / "data" / "train" / "bundle")
@@ -127,14 +127,20 @@ def untrained_model(seed: int = 0) -> Voice2FaceModel:
 
 
 def evaluate_set(model: Voice2FaceModel, z: np.ndarray, items: list[eval_sets.EvalItem],
-                 recognizer: str = "phones") -> tuple[dict[str, Tally], float]:
-    """Tallies for rows "model", "ground truth", "all-zero rig"; and seconds spent in generate."""
+                 recognizer: str = "phones", transcripts: bool = False) -> tuple[dict[str, Tally], float, list[str]]:
+    """Tallies for rows "model", "ground truth", "all-zero rig"; seconds spent in generate; and the clips
+    whose transcript could not be used (`transcripts`: they are sealed by `recognizer` instead)."""
     rows = {"model": Tally(), "ground truth": Tally(), "all-zero rig": Tally()}
     zero_gap = float(metrics.lip_gap(np.zeros((1, len(channels.FACE_CHANNELS))))[0])
     gen_s = 0.0
+    refused = []
     for it in items:
         t0 = time.perf_counter()
-        face = generate(model, it.samples, z, recognizer).face
+        try:
+            face = generate(model, it.samples, z, recognizer, it.text if transcripts else None).face
+        except TranscriptError as e:
+            refused.append(f"{it.id}: {e}")
+            face = generate(model, it.samples, z, recognizer).face
         gen_s += time.perf_counter() - t0
         gt, _ = eval_sets.ground_truth(it)
         if len(face) != len(gt):
@@ -148,7 +154,7 @@ def evaluate_set(model: Voice2FaceModel, z: np.ndarray, items: list[eval_sets.Ev
             rows["model"].add_jitter(metrics.lip_jitter(face), n)
             rows["ground truth"].add_jitter(metrics.lip_jitter(gt), n)
             rows["all-zero rig"].add_jitter(0.0, n)
-    return rows, gen_s
+    return rows, gen_s, refused
 
 
 def print_table(name: str, items: list[eval_sets.EvalItem], rows: dict[str, Tally]) -> None:
@@ -183,6 +189,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--untrained", action="store_true", help="random weights of the bundle architecture "
                                                              "(tests the bench and its speed, not a model)")
     ap.add_argument("--lip-seals", default="phones", choices=RECOGNIZERS, help="whose /p b m/ seal the lips")
+    ap.add_argument("--transcripts", action="store_true", help="seal on each clip's text, force-aligned (the "
+                    "sets' own transcripts; a clip whose text cannot be used is sealed by --lip-seals)")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     args = ap.parse_args(argv)
     wall = time.perf_counter()
@@ -198,7 +206,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.preset not in model.presets:
         raise SystemExit(f"preset {args.preset!r} is not in the model (it has: {', '.join(sorted(model.presets))})")
     z = model.presets[args.preset]
-    print(f"model: {source}, preset {args.preset}, lip seals {args.lip_seals}, "
+    print(f"model: {source}, preset {args.preset}, lip seals {'transcripts, else ' if args.transcripts else ''}"
+          f"{args.lip_seals}, "
           f"TTS set {'full' if args.full else 'quick (--full for all)'}")
     gen_total, audio_total = 0.0, 0.0
     for name in [s.strip() for s in args.sets.split(",") if s.strip()]:
@@ -207,10 +216,12 @@ def main(argv: list[str] | None = None) -> None:
         if not args.full:
             items = eval_sets.quick_subset(items)
         load_s = time.perf_counter() - t0
-        rows, gen_s = evaluate_set(model, z, items, args.lip_seals)
+        rows, gen_s, refused = evaluate_set(model, z, items, args.lip_seals, args.transcripts)
         gen_total += gen_s
         audio_total += sum(i.duration_s for i in items)
         print_table(name, items, rows)
+        if refused:
+            print(f"{len(refused)} clips sealed by {args.lip_seals}, their transcript refused; first: {refused[0]}")
         print(f"({name}: load {load_s:.1f} s, generate {gen_s:.1f} s, metrics "
               f"{time.perf_counter() - t0 - load_s - gen_s:.1f} s)")
     print(f"\nwall time {time.perf_counter() - wall:.1f} s; generate {gen_total:.1f} s for {audio_total / 60:.1f} min "

@@ -335,8 +335,9 @@ def _build_langs(folder: Path) -> list[dict]:
         for e in rng.permutation(entries)[:LANGS_PER_LANGUAGE]:
             with np.load(CORPUS / "utt" / f"{e['id']}.npz", allow_pickle=False) as z:
                 phones = [(float(a), float(b), str(p)) for a, b, p in zip(z["phones_start"], z["phones_end"], z["phones"])]
+                text = str(z["text"])
             samples = audio.load_audio(CORPUS / "utt" / f"{e['id']}.wav")
-            out.append(_save(folder, EvalItem(e["id"], samples, phones, "langs", lang)))
+            out.append(_save(folder, EvalItem(e["id"], samples, phones, "langs", lang, text)))
     return out
 
 
@@ -353,7 +354,8 @@ def _version(name: str) -> str:
         spec = [REAL_CLIPS, ALIGN_SILPROB]
     elif name == "langs":
         index = CORPUS / "index.json"
-        spec = [hashlib.sha1(index.read_bytes()).hexdigest() if index.is_file() else "", LANGS_PER_LANGUAGE, LANGS_SEED]
+        spec = [hashlib.sha1(index.read_bytes()).hexdigest() if index.is_file() else "", LANGS_PER_LANGUAGE, LANGS_SEED,
+                "text"]
     else:
         spec = [queen.LABELLER, queen_speakers(), [queen.MIN_S, queen.MAX_S, queen.SPEECH_DBFS, queen.MIN_SOUND_S]]
     return hashlib.sha1(json.dumps({"format": 3, name: spec}).encode()).hexdigest()[:16]

@@ -89,27 +89,28 @@ def decode_offsets(cvae: CVAE, feats: torch.Tensor, windows: torch.Tensor, z: to
 
 @torch.no_grad()
 def generate(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None = None,
-             recognizer: str = "phones") -> RigCurves:
+             recognizer: str = "phones", transcript: str | None = None) -> RigCurves:
     """16 kHz mono speech -> face and tongue rig curves at 30 fps.
 
     z is the face style latent (a preset's vector); None means the bundled "neutral" preset.
     The tongue decoder always uses z = 0 (paper 3.1.2). `recognizer` is the one whose /p b m/
-    seal the lips (`lip_seal.RECOGNIZERS`). Runs the folded fast path (`rig_curves`);
+    seal the lips (`lip_seal.RECOGNIZERS`); a `transcript` (the line's English text) seals them on its
+    aligned /p b m/ instead (`lip_seal.seal_weights`). Runs the folded fast path (`rig_curves`);
     `generate_unfolded` is the same computation through the meshes.
     """
-    return rig_curves(model, samples, z, recognizer=recognizer)
+    return rig_curves(model, samples, z, recognizer=recognizer, transcript=transcript)
 
 
 @torch.no_grad()
 def generate_unfolded(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None = None,
-                      recognizer: str = "phones") -> RigCurves:
+                      recognizer: str = "phones", transcript: str | None = None) -> RigCurves:
     """The reference path: decoders -> full face/tongue meshes -> Mesh2Rigs (what `rig_curves` folds)."""
     feats, windows = speech_inputs(samples, model.stats)
     face_z = torch.as_tensor(_face_z(model, z))
     face = model.face_m2r(decode_offsets(model.face, feats, windows, face_z)).clamp(0, 1)
     tongue_off = decode_offsets(model.tongue, feats, windows, torch.zeros(model.tongue.cfg.z_dim))
     tongue = model.tongue_m2r(tongue_off.numpy() * model.tongue_scale)
-    face, seal = lip_seal.sealed(face.numpy(), samples, recognizer)
+    face, seal = lip_seal.sealed(face.numpy(), samples, recognizer, transcript)
     return RigCurves(face, np.clip(tongue, 0, 1), seal)
 
 
@@ -218,14 +219,16 @@ class _Clock:
 
 @torch.no_grad()
 def rig_curves(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None = None,
-               timings: dict | None = None, frame_chunk: int | None = None, recognizer: str = "phones") -> RigCurves:
+               timings: dict | None = None, frame_chunk: int | None = None, recognizer: str = "phones",
+               transcript: str | None = None) -> RigCurves:
     """The fast inference path: speech -> rig curves without ever forming a mesh.
 
     Batched over the whole clip, `frame_chunk` (FRAME_CHUNK) frames at a time: per chunk the
     frequency stacks run once per 8 ms bin the chunk's windows reach, the time stacks once per
     window, the LSTMs over 3 window codes per frame, and the folded output layers (see
     `FoldedHeads`). Memory is bounded by the chunk, not the clip, and chunking does not change
-    the result. Then the lips are sealed where `recognizer` hears /p b m/ (`lip_seal`).
+    the result. Then the lips are sealed where `recognizer` hears /p b m/, or where a `transcript`
+    aligns them (`lip_seal.seal_weights`).
     `timings` (a dict), if given, accumulates CPU seconds for "features", "network", "mesh2rig"
     and "phones" (the recognizer and the seal).
     """
@@ -258,6 +261,6 @@ def rig_curves(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None
         proj = hidden[1].double().numpy() @ fold.tongue_w + fold.tongue_b
         tongue[lo:hi] = np.clip(_tongue_from_projection(model.tongue_m2r, proj), 0, 1)
         clock.lap("mesh2rig")
-    face, seal = lip_seal.sealed(face, samples, recognizer)
+    face, seal = lip_seal.sealed(face, samples, recognizer, transcript)
     clock.lap("phones")
     return RigCurves(face, tongue, seal)

@@ -16,6 +16,12 @@ force-aligned for their phones. On English it seals more /p b m/ at the right ti
 held-out TTS 0.822 against 0.793, real English 0.783 against 0.639), but it costs about 1 CPU s per audio
 s against 0.13 for the phone search measured alongside, and on speech in other languages it is no
 better (README "Measured"), so it is the user's choice, not the default.
+
+A transcript (the line's English text, as game dialogue has) replaces both: its words are force-aligned,
+the lips are sealed on their P, B and M, and kept from meeting on the frames aligned to the other speech
+phones, more than OPEN_MARGIN frames from a seal (the cVAE's own closures there are false ones). From
+recognized phones that opening lowered every language of the development set; from a known text it
+raised it (README "Measured").
 bpy-free.
 """
 from __future__ import annotations
@@ -31,7 +37,8 @@ import numpy as np
 from .audio import SAMPLE_RATE
 from .channels import FACE_CHANNELS, FPS
 from .performance import CLOSE, JAW, PRESS, seal_to_mouth_close
-from .pocketsphinx_align import align_pocketsphinx, decode_utterance, pcm16
+from .phonemes import is_silence
+from .pocketsphinx_align import align_pocketsphinx, cmu_dictionary, decode_utterance, pcm16
 from .template_head import CLOSE_SEAL_JAW, PRESS_SEAL
 
 LANGUAGE_WEIGHT = 2.0  # against pocketsphinx's default 6.5: closure F1 0.774 / 0.663 vs 0.627 / 0.500
@@ -41,6 +48,10 @@ FRAMES_PER_S = 100     # pocketsphinx's frame rate
 PIECE_S = 60.0         # longer audio is recognized in pieces of this length: bounds the search's memory
 BILABIAL_PHONES = frozenset({"P", "B", "M"})
 EDGE_SEAL = 0.5        # seal on the frame before and after a sealed run
+OPEN_MARGIN = 1        # frames next to a seal that a transcript's other phones do not open: corpus English
+                       # validation lines scored closure F1 0.810 with 0, 0.843 with 1, 2 and 3
+MAX_TRANSCRIPT_S = 300.0  # a transcript is aligned in one piece, for a line, not a whole recording (287 s of
+                          # speech took 31 CPU s and peaked at 2.2 GB)
 PARTING = [FACE_CHANNELS.index(c) for c in ("mouthLowerDownLeft", "mouthLowerDownRight", "mouthUpperUpLeft",
                                             "mouthUpperUpRight", "mouthFunnel")]  # they open the lips whatever the jaw
 
@@ -130,31 +141,91 @@ def bilabial_frames(recognized: list[Segment], n_frames: int) -> np.ndarray:
     return out
 
 
-def sealed(face: np.ndarray, samples: np.ndarray, recognizer: str = "phones") -> tuple[np.ndarray, np.ndarray]:
+def sealed(face: np.ndarray, samples: np.ndarray, recognizer: str = "phones",
+           transcript: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The generated face rig values of `samples` with their seals, and the seal weights (kept so a
     style's rig correction can be followed by the same seals)."""
-    weights = seal_weights(samples, len(face), recognizer)
+    weights = seal_weights(samples, len(face), recognizer, transcript)
     return seal_lips(face, weights), weights
 
 
-def seal_weights(samples: np.ndarray, n_frames: int, recognizer: str = "phones") -> np.ndarray:
-    """(n_frames,) how far to seal each frame: 1 inside a recognized /p b m/, EDGE_SEAL next to one, else 0."""
+class TranscriptError(ValueError):
+    """A transcript that cannot be used; the message says why and what to do."""
+
+
+def transcript_words(text: str) -> list[str]:
+    """The words of an English transcript as the aligner's dictionary spells them (lower case; hyphens and
+    punctuation split words). Raises TranscriptError naming any word the dictionary lacks."""
+    words = re.findall(r"[a-z0-9']+", text.lower().replace("\u2019", "'"))
+    words = [w.strip("'") for w in words if w.strip("'")]
+    if not words:
+        raise TranscriptError("the transcript has no words: type the line's text, or clear it to seal from the audio")
+    known = cmu_dictionary()
+    unknown = sorted({w for w in words if w not in known})
+    if unknown:
+        raise TranscriptError(f"transcript words not in the English dictionary: {', '.join(unknown)}. Write them "
+                              "as they sound in dictionary words (numbers as words, e.g. 'ten'), or clear the transcript")
+    return words
+
+
+def align_transcript(samples: np.ndarray, text: str) -> list[Segment]:
+    """The phones of `text` force-aligned to 16 kHz mono speech, as (phone, first frame, last frame) at 100 fps;
+    pauses PAU. Raises TranscriptError when the text cannot be aligned to the audio."""
+    words = transcript_words(text)
+    if len(samples) > MAX_TRANSCRIPT_S * SAMPLE_RATE:
+        raise TranscriptError(f"a transcript is aligned for a line of up to {MAX_TRANSCRIPT_S:.0f} s, and this audio "
+                              f"is {len(samples) / SAMPLE_RATE:.0f} s: split it into lines, or clear the transcript")
+    try:
+        phones, _ = align_pocketsphinx(samples, " ".join(words))
+    except RuntimeError as e:
+        raise TranscriptError("the transcript could not be aligned to the audio: check that it is this line's "
+                              "text") from e
+    return [(p.upper(), round(s * FRAMES_PER_S), round(e * FRAMES_PER_S) - 1) for s, e, p in phones]
+
+
+def seal_weights(samples: np.ndarray, n_frames: int, recognizer: str = "phones",
+                 transcript: str | None = None) -> np.ndarray:
+    """(n_frames,) how far to seal each frame: 1 inside a /p b m/, EDGE_SEAL next to one, else 0; with a
+    transcript, -1 on the frames it aligns to other speech phones, more than OPEN_MARGIN from a seal."""
     if recognizer not in RECOGNIZERS:
         raise ValueError(f"unknown recognizer {recognizer!r}: use one of {', '.join(RECOGNIZERS)}")
-    segments = recognize(samples) if recognizer == "phones" else recognize_words(samples)
-    inside = bilabial_frames(segments, n_frames).astype(np.float32)
-    edges = np.maximum(np.r_[inside[1:], 0.0], np.r_[0.0, inside[:-1]]) * EDGE_SEAL
-    return np.maximum(inside, edges).astype(np.float32)
+    if transcript:
+        segments = align_transcript(samples, transcript)
+    else:
+        segments = recognize(samples) if recognizer == "phones" else recognize_words(samples)
+    inside = bilabial_frames(segments, n_frames)
+    weights = inside.astype(np.float32)
+    edges = np.maximum(np.r_[weights[1:], 0.0], np.r_[0.0, weights[:-1]]) * EDGE_SEAL
+    weights = np.maximum(weights, edges)
+    if transcript:
+        near = np.convolve(inside, np.ones(2 * OPEN_MARGIN + 1), "same") > 0
+        weights[_speech_frames(segments, n_frames) & ~near] = -1.0
+    return weights.astype(np.float32)
+
+
+def _speech_frames(segments: list[Segment], n_frames: int) -> np.ndarray:
+    """Animation frames whose time lies inside a segment's phone other than a pause or a /p b m/."""
+    t = np.arange(n_frames) / FPS * FRAMES_PER_S
+    out = np.zeros(n_frames, bool)
+    for phone, first, last in segments:
+        if phone not in BILABIAL_PHONES and not is_silence(phone):
+            out |= (t >= first) & (t < last + 1)
+    return out
 
 
 def seal_lips(face: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Face rig values sealed by `weights` (0: unchanged, 1: lips meet).
+    """Face rig values sealed by `weights` (0: unchanged, 1: lips meet, -1: mouthClose and mouthPress out,
+    so the lips do not meet).
 
     mouthClose cancels jawOpen's opening up to jawOpen = CLOSE_SEAL_JAW, so a wider jaw is brought up to
     that; it closes only that share of the lips' rest gap, so mouthPress closes the rest (without it, the
     lips stayed 1-1.5 mm apart on a nearly shut jaw, as most /p b m/ have). Closing channels are raised
     to the seal's values, never lowered; the lip-parting channels are scaled by 1 - weight."""
     out = np.array(face, np.float32)
+    keep = 1.0 + np.minimum(weights, 0.0)
+    out[:, CLOSE] *= keep
+    out[:, PRESS] *= keep[:, None]
+    weights = np.maximum(weights, 0.0)
     out[:, JAW] -= weights * np.maximum(out[:, JAW] - CLOSE_SEAL_JAW, 0.0)
     close = np.clip(seal_to_mouth_close(np.ones(len(out)), out[:, JAW]), 0.0, 1.0)
     out[:, CLOSE] = np.maximum(out[:, CLOSE], weights * close)

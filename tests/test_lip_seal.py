@@ -109,13 +109,16 @@ def test_the_english_word_recognizer_seals_the_m_of_meters():
     assert np.flatnonzero(weights == 1).tolist() == [46, 47]  # 30 fps frames at 1.533 and 1.567 s
 
 
-@needs_goforward
-def test_words_the_aligner_cannot_place_fall_back_to_the_phone_search(monkeypatch):
-    samples = eval_sets.read_clip(eval_sets.PS_DATA / "goforward.raw")
-
+@pytest.fixture
+def aligner_fails(monkeypatch):
     def cannot_align(*args):
         raise RuntimeError("no path")
     monkeypatch.setattr(lip_seal, "align_pocketsphinx", cannot_align)
+
+
+@needs_goforward
+def test_words_the_aligner_cannot_place_fall_back_to_the_phone_search(aligner_fails):
+    samples = eval_sets.read_clip(eval_sets.PS_DATA / "goforward.raw")
     assert lip_seal.recognize_words(samples) == lip_seal.recognize(samples)
 
 
@@ -132,3 +135,60 @@ def test_generation_seals_with_the_chosen_recognizer(tiny_model):
     curves = generate(tiny_model, samples, recognizer="english_words")
     assert np.array_equal(curves.seal, lip_seal.seal_weights(samples, len(curves.face), "english_words"))
     assert (metrics.lip_gap(curves.face)[curves.seal == 1] < metrics.CLOSED_GAP_M).all()
+
+
+def test_transcript_words_are_the_dictionarys_and_unknown_ones_are_named():
+    assert lip_seal.transcript_words("Go forward, TEN meters\u2014well-known!") == [
+        "go", "forward", "ten", "meters", "well", "known"]
+    assert lip_seal.transcript_words("'Don\u2019t map it.'") == ["don't", "map", "it"]
+    with pytest.raises(lip_seal.TranscriptError, match="10, zorblax"):
+        lip_seal.transcript_words("Zorblax has 10 maps")
+    with pytest.raises(lip_seal.TranscriptError, match="no words"):
+        lip_seal.transcript_words(" ?! ")
+
+
+def test_negative_weights_keep_the_lips_from_meeting():
+    face = np.zeros((3, len(FACE_CHANNELS)), np.float32)
+    face[:, FACE_CHANNELS.index("jawOpen")] = 0.2
+    face[:, FACE_CHANNELS.index("mouthSmileLeft")] = 0.3
+    closed = lip_seal.seal_lips(face, np.ones(3, np.float32))  # as the cVAE's own closures are made
+    assert (metrics.lip_gap(closed) < metrics.CLOSED_GAP_M).all()
+    out = lip_seal.seal_lips(closed, np.array([-1, 0, -0.5], np.float32))
+    gap = metrics.lip_gap(out)
+    assert gap[0] > 2 * metrics.CLOSED_GAP_M and np.array_equal(out[1], closed[1]) and gap[1] < gap[2] < gap[0]
+    others = [i for i, c in enumerate(FACE_CHANNELS) if c not in ("mouthClose", "mouthPressLeft", "mouthPressRight")]
+    assert np.array_equal(out[:, others], closed[:, others])
+
+
+@needs_goforward
+def test_a_transcript_seals_its_bilabials_and_opens_its_other_speech():
+    samples = eval_sets.read_clip(eval_sets.PS_DATA / "goforward.raw")
+    weights = lip_seal.seal_weights(samples, 90, transcript="Go forward ten meters.")
+    assert np.flatnonzero(weights == 1).tolist() == [46, 47]  # the M at 1.53-1.59 s, as the aligner puts it
+    assert weights[45] == weights[48] == lip_seal.EDGE_SEAL
+    opened = np.flatnonzero(weights == -1)
+    assert len(opened) > 20 and weights[44] == weights[49] == -1  # OPEN_MARGIN (1) frame either side kept
+    segments = lip_seal.align_transcript(samples, "go forward ten meters")
+    pause = ~lip_seal._speech_frames(segments, 90) & ~lip_seal.bilabial_frames(segments, 90)
+    assert pause[:5].all() and (weights[pause] >= 0).all()  # the silence before the words is left alone
+
+
+@needs_goforward
+def test_a_transcript_that_cannot_be_used_is_refused_with_the_reason(aligner_fails, monkeypatch):
+    samples = eval_sets.read_clip(eval_sets.PS_DATA / "goforward.raw")
+    with pytest.raises(lip_seal.TranscriptError, match="this line's text"):
+        lip_seal.seal_weights(samples, 90, transcript="go forward ten meters")
+    monkeypatch.setattr(lip_seal, "MAX_TRANSCRIPT_S", 1.0)
+    with pytest.raises(lip_seal.TranscriptError, match="split it into lines"):
+        lip_seal.seal_weights(samples, 90, transcript="go forward ten meters")
+
+
+@needs_goforward
+def test_generation_seals_on_the_transcript(tiny_model):
+    from voice2face.core.inference import generate
+
+    samples = eval_sets.read_clip(eval_sets.PS_DATA / "goforward.raw")
+    curves = generate(tiny_model, samples, transcript="go forward ten meters")
+    assert np.array_equal(curves.seal, lip_seal.seal_weights(samples, len(curves.face), transcript="go forward ten meters"))
+    assert (metrics.lip_gap(curves.face)[curves.seal == 1] < metrics.CLOSED_GAP_M).all()
+    assert (metrics.lip_gap(curves.face)[curves.seal == -1] > metrics.CLOSED_GAP_M).all()
