@@ -20,11 +20,12 @@ class VOICE2FACE_OT_generate_lipsync(bpy.types.Operator):
 
     def execute(self, context):
         from ..core.audio import AudioError  # torch-dependent modules load on first use, not at register
+        from ..core.lip_seal import TranscriptError
         from ..weights_io.bundle import BundleError
         from .lipsync import generate_for_strip
         try:
             result = generate_for_strip(context, self.strip)
-        except (LookupError, AudioError, BundleError) as err:
+        except (LookupError, AudioError, BundleError, TranscriptError) as err:
             self.report({"ERROR"}, str(err))
             return {"CANCELLED"}
         self.report({"INFO"}, result.summary())

@@ -164,9 +164,14 @@ def register() -> None:
     for cls in CLASSES:
         bpy.utils.register_class(cls)
     bpy.types.Scene.voice2face = PointerProperty(type=VOICE2FACE_PG_settings)
+    bpy.types.Strip.voice2face_transcript = StringProperty(
+        name="Transcript", default="",
+        description="The line's English text (optional): the lips seal on its p, b and m, force-aligned to the "
+                    "audio, and stay apart on its other sounds; empty seals where Lip Seals' recognizer hears them")
 
 
 def unregister() -> None:
+    del bpy.types.Strip.voice2face_transcript
     del bpy.types.Scene.voice2face
     for cls in reversed(CLASSES):
         bpy.utils.unregister_class(cls)

@@ -33,6 +33,7 @@ class VOICE2FACE_PT_main(bpy.types.Panel):
         strip = se.active_strip if se else None
         if strip is not None and strip.type == "SOUND":
             layout.label(text=f"Strip: {strip.name}", icon="SOUND")
+            layout.prop(strip, "voice2face_transcript")
         else:
             layout.label(text="Make a sound strip active in the Sequencer", icon="INFO")
         layout.operator("voice2face.generate_lipsync", icon="PLAY_SOUND")

@@ -1,12 +1,13 @@
 """Demo: the template head speaks the bundled sample line.
 
-    ./dev demo [--out out/demo] [--fps 24] [--presets neutral,smiling] [--lip-seals ENGLISH_WORDS]
+    ./dev demo [--out out/demo] [--fps 24] [--presets neutral,smiling] [--lip-seals ENGLISH_WORDS] [--transcript]
     blender --background --python scripts/demo.py -- [--out out/demo] [--fps 24]
 
 Builds a scene with the template head, adds samples/sample_line.wav as a sound strip, runs
-Generate Lip Sync, saves a .blend, and writes a contact sheet and a curve plot. With
---presets A,B it also renders the same line in two style presets side by side
-(contact_sheet_presets.png: each picked frame in A, then in B).
+Generate Lip Sync (with --transcript, the line's text in the strip's Transcript field), saves a
+.blend, and writes a contact sheet and a curve plot. With --presets A,B it also renders the
+same line in two style presets side by side (contact_sheet_presets.png: each picked frame in A,
+then in B).
 """
 from __future__ import annotations
 
@@ -39,6 +40,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--presets", default="", help="two style presets to render side by side, e.g. neutral,smiling")
     ap.add_argument("--lip-seals", default="PHONES", choices=("PHONES", "ENGLISH_WORDS"),
                     help="the sidebar's Lip Seals: PHONES (Any Language, the default) or ENGLISH_WORDS (English)")
+    ap.add_argument("--transcript", action="store_true",
+                    help="type the sample line's text into the strip's Transcript field before generating")
     args = ap.parse_args(argv)
     compare = [p for p in args.presets.split(",") if p]
     if compare and len(compare) != 2:
@@ -60,6 +63,8 @@ def main(argv: list[str]) -> int:
     strip = se.strips.new_sound("sample_line", str(SAMPLE), 1, start)
     se.active_strip = strip
     scene.voice2face.lip_seals = args.lip_seals
+    if args.transcript:
+        strip.voice2face_transcript = json.loads(SAMPLE.with_suffix(".json").read_text())["text"]
     scene.frame_start, scene.frame_end = strip.frame_final_start, strip.frame_final_end - 1
     with bpy.context.temp_override(object=head, active_object=head, selected_objects=[head]):
         bpy.ops.voice2face.generate_lipsync()

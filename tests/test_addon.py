@@ -158,6 +158,23 @@ def test_english_lip_seals_key_what_the_english_recognizer_seals(scene):
     assert not np.array_equal(curves.seal, phones.seal)  # the choice did reach the seals
 
 
+def test_a_strips_transcript_keys_what_its_aligned_seals_give(scene):
+    from voice2face.core.audio import load_audio
+    from voice2face.core.inference import generate as model_generate
+    from voice2face.core.retime import curves_at_times
+    from voice2face.weights_io.bundle import cached_bundle
+    scene.render.fps = 30
+    head = add_head()
+    text = json.loads(SAMPLE.with_suffix(".json").read_text())["text"]
+    add_strip(scene, SAMPLE, start=1).voice2face_transcript = text
+    assert generate(head) == {"FINISHED"}
+    frames, values = face_rig_from_keys(head, scene.voice2face.rig)
+    model = cached_bundle()
+    curves = model_generate(model, load_audio(SAMPLE), model.presets["neutral"], transcript=text)
+    assert np.abs(values - curves_at_times(curves.face, (frames - 1) / 30)).max() < 1e-4
+    assert (curves.seal == -1).any()  # the transcript, not a recognizer, made the seals
+
+
 def test_lips_come_together_on_bilabials_and_open_on_vowels(scene):
     """Read back from the keys: each /p b m/ pulls the lips far closer than the vowels around it.
 
@@ -232,7 +249,7 @@ def _corrupt(path):
 
 
 @pytest.mark.parametrize("case", ["no_strip", "color_strip", "no_head", "head_without_channels",
-                                  "corrupt_audio", "missing_audio", "silent_audio"])
+                                  "corrupt_audio", "missing_audio", "silent_audio", "unknown_transcript_word"])
 def test_refused_inputs_say_why_and_change_nothing(scene, tmp_path, case):
     head = add_head()
     wav = tmp_path / "line.wav"
@@ -242,7 +259,7 @@ def test_refused_inputs_say_why_and_change_nothing(scene, tmp_path, case):
         se = scene.sequence_editor_create()
         se.active_strip = se.strips.new_effect("color", "COLOR", 1, 1, length=20)
     elif case != "no_strip":
-        add_strip(scene, wav)
+        add_strip(scene, wav).voice2face_transcript = "Zorblax brought a map" if case == "unknown_transcript_word" else ""
     if case == "no_head":
         bpy.context.view_layer.objects.active = None
         scene.voice2face.head = None
@@ -262,7 +279,8 @@ def test_refused_inputs_say_why_and_change_nothing(scene, tmp_path, case):
         generate(target)
     words = {"no_strip": "sound strip", "color_strip": "not a sound strip", "no_head": "No head",
              "head_without_channels": "none of the model's channels", "corrupt_audio": "line.wav",
-             "missing_audio": "does not exist", "silent_audio": "silence"}[case]
+             "missing_audio": "does not exist", "silent_audio": "silence",
+             "unknown_transcript_word": "zorblax"}[case]
     assert words in str(err.value)
     assert snapshot() == before
 
