@@ -9,17 +9,21 @@ Curve file (`<out>/curves/<line id>.json`, one per line; see docs/curve_format.m
     {"format": "voice2face-curves", "version": 1, "line": "<line id>", "fps": 30,
      "frame_count": n, "channels": ["jawOpen", ...], "values": [[v_ch0, v_ch1, ...], ...],
      "audio": {"path": "<as given>", "seconds": s}, "model": "<bundle sha1>", "preset": "<name>",
-     "lip_seals": "phones" | "english_words"}
+     "lip_seals": "phones" | "english_words", "transcript": "<the line's text, or empty>"}
 
 `values[t][c]` is channel `channels[c]` at time t / fps seconds from the start of the audio,
 rounded to 6 decimals (rig values are in [0, 1]; jawOpen 1 = the jaw bone at JAW_MAX_ANGLE).
-The file is a pure function of the audio, the model, the preset and the lip seals: the same line gives the
-same bytes whatever the number of workers or shards.
+The file is a pure function of the audio, the model, the preset, the lip seals and the transcript: the same
+line gives the same bytes whatever the number of workers or shards.
+
+Transcripts: a line's English text, from the manifest's `text` column or, for a folder, the `.txt` file beside
+its audio file (same name). A line with one is sealed on the text's force-aligned p, b, m instead of a
+recognizer's (`lip_seal.seal_weights`); a text that cannot be used fails that line with the reason.
 
 Resume ledger: `<out>/ledger/<shard>.jsonl`, one JSON object per finished line, appended by the
 process that made it (so concurrent workers and cluster jobs never write the same file). A line
 is skipped when an entry has the same audio (size and mtime, or else sha1), model, preset, lip
-seals and the curve file still exists.
+seals and transcript, and the curve file still exists.
 """
 from __future__ import annotations
 
@@ -45,7 +49,8 @@ DECIMALS = 6
 AUDIO_SUFFIXES = (".wav", ".flac", ".ogg", ".oga", ".mp3", ".aif", ".aiff", ".m4a", ".opus")
 MAX_ACTION_NAME = 63  # bytes: Blender's ID name limit; Actions are named "V2F_<line id>"
 ACTION_PREFIX = "V2F_"
-MANIFEST_COLUMNS = ("line_id", "audio", "target", "preset")
+MANIFEST_COLUMNS = ("line_id", "audio", "target", "preset", "text")
+TRANSCRIPT_SUFFIX = ".txt"  # a folder's transcripts: <audio file name without suffix>.txt beside the audio
 
 
 @dataclass(frozen=True)
@@ -57,6 +62,7 @@ class Line:
     target: str = ""            # object name in the scene ("" = the default head)
     preset: str = ""            # style preset ("" = the run's --preset)
     source: str = ""            # where it came from, for messages ("manifest.csv:12")
+    text: str = ""              # the line's transcript ("" = seal from the audio alone)
 
 
 @dataclass(frozen=True)
@@ -88,8 +94,8 @@ def check_line_id(line_id: str) -> str | None:
 def parse_manifest(path: str | os.PathLike) -> tuple[list[Line], list[Problem]]:
     """Lines of a CSV manifest and the problems of its bad rows (which are left out).
 
-    Columns: line_id, audio, target (optional), preset (optional). A header row naming them is
-    optional (without one, that column order is assumed). Relative audio paths are relative to
+    Columns: line_id, audio, target (optional), preset (optional), text (optional: the line's
+    transcript). A header row naming them is optional (without one, that column order is assumed). Relative audio paths are relative to
     the manifest's folder. Blank lines and lines starting with '#' are ignored.
     """
     path = Path(path)
@@ -110,12 +116,12 @@ def parse_manifest(path: str | os.PathLike) -> tuple[list[Line], list[Problem]]:
         head = [c.strip().lower() for c in row]
         if head and head[0] in ("line_id", "id", "line"):
             aliases = {"id": "line_id", "line": "line_id", "path": "audio", "file": "audio", "style": "preset",
-                       "object": "target"}
+                       "object": "target", "transcript": "text"}
             columns = [aliases.get(c, c) for c in head]
             unknown = [c for c in columns if c not in MANIFEST_COLUMNS]
             if "audio" not in columns or unknown:
                 return [], [Problem("", f"{path}:{i + 1}", f"bad header {row}: columns are "
-                                    f"{', '.join(MANIFEST_COLUMNS)} (target and preset optional)")]
+                                    f"{', '.join(MANIFEST_COLUMNS)} (target, preset and text optional)")]
             start = i + 1
         break
     for i in range(start, len(rows)):
@@ -140,12 +146,13 @@ def parse_manifest(path: str | os.PathLike) -> tuple[list[Line], list[Problem]]:
         seen[line_id] = where
         p = Path(os.path.expanduser(audio))
         lines.append(Line(line_id, p if p.is_absolute() else base / p, rec.get("target", ""), rec.get("preset", ""),
-                          where))
+                          where, rec.get("text", "")))
     return lines, problems
 
 
 def scan_folder(folder: str | os.PathLike) -> tuple[list[Line], list[Problem]]:
-    """Every audio file under `folder` (recursively), line id = its path without suffix, '/'-separated."""
+    """Every audio file under `folder` (recursively), line id = its path without suffix, '/'-separated; its
+    transcript, the TRANSCRIPT_SUFFIX file of the same name beside it, if there is one."""
     folder = Path(folder)
     if not folder.is_dir():
         return [], [Problem("", str(folder), "not a folder")]
@@ -158,11 +165,25 @@ def scan_folder(folder: str | os.PathLike) -> tuple[list[Line], list[Problem]]:
         bad = check_line_id(line_id)
         if bad is None and len(paths) > 1:
             bad = f"several files for line '{line_id}': {', '.join(p.name for p in paths)}"
+        text = ""
+        if bad is None:
+            text, bad = _sidecar_text(paths[0])
         if bad is not None:
             problems.append(Problem(line_id, str(paths[0]), bad))
         else:
-            lines.append(Line(line_id, paths[0].resolve(), source=str(paths[0])))
+            lines.append(Line(line_id, paths[0].resolve(), source=str(paths[0]), text=text))
     return lines, problems
+
+
+def _sidecar_text(audio: Path) -> tuple[str, str | None]:
+    """(transcript beside `audio` or "", None) or ("", why it cannot be read)."""
+    path = audio.with_suffix(TRANSCRIPT_SUFFIX)
+    if not path.is_file():
+        return "", None
+    try:
+        return " ".join(path.read_text(encoding="utf-8-sig").split()), None
+    except (OSError, UnicodeDecodeError) as e:
+        return "", f"cannot read the transcript {path.name}: {e}"
 
 
 def read_inputs(source: str | os.PathLike) -> tuple[list[Line], list[Problem]]:
@@ -206,7 +227,7 @@ def curve_filename(line_id: str) -> str:
 
 
 def curve_document(line: str, fps: float, channels: Sequence[str], values: np.ndarray, audio_path: str,
-                   seconds: float, model: str, preset: str, lip_seals: str = "phones") -> dict:
+                   seconds: float, model: str, preset: str, lip_seals: str = "phones", transcript: str = "") -> dict:
     values = np.asarray(values, np.float64)
     if values.shape[1:] != (len(channels),):
         raise ValueError(f"values {values.shape} do not match {len(channels)} channels")
@@ -214,7 +235,7 @@ def curve_document(line: str, fps: float, channels: Sequence[str], values: np.nd
     return {"format": FORMAT, "version": VERSION, "line": line, "fps": fps, "frame_count": int(len(values)),
             "channels": list(channels), "values": rows.tolist(),
             "audio": {"path": audio_path, "seconds": round(float(seconds), 6)}, "model": model, "preset": preset,
-            "lip_seals": lip_seals}
+            "lip_seals": lip_seals, "transcript": transcript}
 
 
 def dumps_curves(doc: dict) -> bytes:
@@ -309,6 +330,8 @@ class Ledger:
         if e is None or e.get("model") != model or e.get("preset") != preset or e.get("preset_z") != preset_z:
             return False
         if e.get("lip_seals", "phones") != lip_seals:  # entries from before the choice existed were phones
+            return False
+        if e.get("transcript", "") != line.text:
             return False
         if not (self.out / e.get("curves", "")).is_file():
             return False
@@ -468,24 +491,26 @@ def generate_line(line: Line, model, style, preset: str, model_fp: str, out: Pat
     from . import channels
     from .audio import SAMPLE_RATE, AudioError, load_audio
     from .inference import rig_curves
+    from .lip_seal import TranscriptError
 
     where = line.source or str(line.audio)
     try:
         samples = load_audio(line.audio, max_seconds=max_seconds)
         stamp = audio_stamp(line.audio)
-        curves = rig_curves(model, samples, style.z, recognizer=lip_seals)
+        curves = rig_curves(model, samples, style.z, recognizer=lip_seals, transcript=line.text or None)
         seconds = len(samples) / SAMPLE_RATE
         fps = int(channels.FPS) if float(channels.FPS).is_integer() else channels.FPS
         doc = curve_document(line.id, fps, channels.FACE_CHANNELS + channels.TONGUE_CHANNELS,
                              np.concatenate([style.face_output(curves), curves.tongue], 1), str(line.audio),
-                             seconds, model_fp, preset, lip_seals)
+                             seconds, model_fp, preset, lip_seals, line.text)
         path = curve_path(out, line.id)
         data = write_curves(path, doc)
         ledger.add({"line": line.id, "audio": stamp, "model": model_fp, "preset": preset, "lip_seals": lip_seals,
+                    "transcript": line.text,
                     "preset_z": style_fingerprint(style), "curves": path.relative_to(out).as_posix(),
                     "curves_sha1": hashlib.sha1(data).hexdigest(), "seconds": seconds})
         return seconds, None
-    except AudioError as e:
+    except (AudioError, TranscriptError) as e:
         return 0.0, Problem(line.id, where, str(e))
     except MemoryError:
         return 0.0, Problem(line.id, where, "out of memory")

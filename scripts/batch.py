@@ -3,9 +3,11 @@
     python scripts/batch.py INPUT --out OUT [--scene scene.blend] [options]
     blender --background [scene.blend] --python scripts/batch.py -- INPUT --out OUT [options]
 
-INPUT is a folder (every audio file under it; line id = path without suffix) or a CSV manifest
-with columns line_id,audio[,target[,preset]] (header optional; relative paths are relative to
-the manifest). Per line it writes OUT/curves/<line id>.json (docs/curve_format.md) and keys an
+INPUT is a folder (every audio file under it; line id = path without suffix; a .txt file of the
+same name beside it is the line's transcript) or a CSV manifest with columns
+line_id,audio[,target[,preset[,text]]] (header optional; relative paths are relative to the
+manifest; text = the line's transcript). A line with an English transcript is sealed on its
+force-aligned p, b, m instead of --lip-seals' recognizer. Per line it writes OUT/curves/<line id>.json (docs/curve_format.md) and keys an
 Action 'V2F_<line id>' (fake user) on the target; the Actions are saved in OUT/lines.blend (with
 --shard i/N: OUT/blend/shard-i-of-N.blend). A rerun skips lines whose audio, model and preset
 are unchanged. A bad line is reported and skipped; the exit status is 1 if any line failed.
@@ -52,7 +54,8 @@ def import_package():
 def parse_args(argv: list[str]) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="scripts/batch.py", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("input", help="folder of audio files, or CSV manifest (line_id,audio[,target[,preset]])")
+    ap.add_argument("input", help="folder of audio files (+ .txt transcripts), or CSV manifest "
+                    "(line_id,audio[,target[,preset[,text]]])")
     ap.add_argument("--out", required=True, type=Path, help="output folder (curves/, ledger/, lines.blend)")
     ap.add_argument("--scene", default="", help=".blend with the character (default: the file Blender opened, "
                     "else an empty scene with the template head)")

@@ -152,6 +152,37 @@ def test_folder_with_a_bad_file_then_resume(job):
     assert batch.read_curves(out / "curves" / "bye.json")["lip_seals"] == "english_words"
 
 
+
+def test_transcripts_beside_the_audio_seal_their_lines_and_a_bad_one_fails_its_line(job):
+    text = json.loads((ROOT / "samples" / "sample_line.json").read_text())["text"]
+    folder = job / "spoken"
+    folder.mkdir()
+    for name, words in (("line", text), ("odd", "Zorblax maps")):
+        sf.write(folder / f"{name}.wav", audio.load_audio(SAMPLE), 16000)
+        (folder / f"{name}.txt").write_text(words + "\n")
+    out = job / "out_text"
+    r = run_batch(folder, "--out", out, "--model", job / "bundle", "--no-blend")
+    assert r.returncode == 1 and "1 generated" in r.stdout and "1 failed" in r.stdout, r.stdout + r.stderr
+    assert "zorblax" in r.stdout.split("FAILED:")[1]
+    doc = batch.read_curves(out / "curves" / "line.json")
+    assert doc["transcript"] == text
+    (folder / "odd.txt").unlink()
+    r2 = run_batch(folder, "--out", out, "--model", job / "bundle", "--no-blend")
+    assert r2.returncode == 0 and "1 generated, 1 skipped" in r2.stdout, r2.stdout + r2.stderr
+    assert batch.read_curves(out / "curves" / "odd.json")["transcript"] == ""
+    (folder / "line.txt").write_text("Bob brought a map of Peru.")
+    r3 = run_batch(folder, "--out", out, "--model", job / "bundle", "--no-blend")
+    assert "1 generated, 1 skipped" in r3.stdout, r3.stdout + r3.stderr  # the changed text: redone
+    sealed_with = batch.read_curves(out / "curves" / "line.json")
+    assert sealed_with["transcript"] == "Bob brought a map of Peru." and sealed_with["values"] != doc["values"]
+
+
+def test_a_manifest_text_column_is_the_lines_transcript(tmp_path):
+    m = tmp_path / "lines.csv"
+    m.write_text('line_id,audio,text\nintro_01,a.wav,"Bob, a map."\nintro_02,b.wav,\n')
+    lines, problems = batch.parse_manifest(m)
+    assert [(ln.id, ln.text) for ln in lines] == [("intro_01", "Bob, a map."), ("intro_02", "")] and not problems
+
 def check_blend(path, want_frames):
     """Actions of the saved .blend (in a fresh process, as a user would open it)."""
     code = ("import bpy, json, sys; bpy.ops.wm.open_mainfile(filepath=sys.argv[1]); from bpy_extras import anim_utils; "
