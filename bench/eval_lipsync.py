@@ -39,7 +39,8 @@ import eval_sets  # noqa: E402  (also makes `voice2face` importable)
 
 from voice2face.core import channels, metrics  # noqa: E402
 from voice2face.core.inference import Voice2FaceModel, generate  # noqa: E402
-from voice2face.core.lip_seal import RECOGNIZERS, TranscriptError  # noqa: E402
+from voice2face.core.lip_seal import RECOGNIZERS  # noqa: E402
+from voice2face.core.transcript import TranscriptError  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 BUNDLE_CANDIDATES = (ROOT / "weights_io" / "bundled", ROOT / "data" / "train" / "bundle")

@@ -491,7 +491,7 @@ def generate_line(line: Line, model, style, preset: str, model_fp: str, out: Pat
     from . import channels
     from .audio import SAMPLE_RATE, AudioError, load_audio
     from .inference import rig_curves
-    from .lip_seal import TranscriptError
+    from .transcript import TranscriptError
 
     where = line.source or str(line.audio)
     try:

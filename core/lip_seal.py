@@ -17,9 +17,9 @@ held-out TTS 0.822 against 0.793, real English 0.783 against 0.639), but it cost
 s against 0.13 for the phone search measured alongside, and on speech in other languages it is no
 better (README "Measured"), so it is the user's choice, not the default.
 
-A transcript (the line's English text, as game dialogue has) replaces both: its words are force-aligned,
-the lips are sealed on their P, B and M, and kept from meeting on the frames aligned to the other speech
-phones, more than OPEN_MARGIN frames from a seal (the cVAE's own closures there are false ones). From
+A transcript (the line's English text, as game dialogue has; `core/transcript.py`) replaces both: its words
+are force-aligned, the lips are sealed on their P, B and M, and kept from meeting on the frames aligned to
+the other speech phones, more than OPEN_MARGIN frames from a seal (the cVAE's own closures there are false ones). From
 recognized phones that opening lowered every language of the development set; from a known text it
 raised it (README "Measured").
 bpy-free.
@@ -38,8 +38,9 @@ from .audio import SAMPLE_RATE
 from .channels import FACE_CHANNELS, FPS
 from .performance import CLOSE, JAW, PRESS, seal_to_mouth_close
 from .phonemes import is_silence
-from .pocketsphinx_align import align_pocketsphinx, cmu_dictionary, decode_utterance, pcm16
+from .pocketsphinx_align import align_pocketsphinx, decode_utterance, pcm16
 from .template_head import CLOSE_SEAL_JAW, PRESS_SEAL
+from .transcript import align_transcript
 
 LANGUAGE_WEIGHT = 2.0  # against pocketsphinx's default 6.5: closure F1 0.774 / 0.663 vs 0.627 / 0.500
                        # (held-out TTS / real English, measured with noise removal still on)
@@ -50,8 +51,6 @@ BILABIAL_PHONES = frozenset({"P", "B", "M"})
 EDGE_SEAL = 0.5        # seal on the frame before and after a sealed run
 OPEN_MARGIN = 1        # frames next to a seal that a transcript's other phones do not open: corpus English
                        # validation lines scored closure F1 0.810 with 0, 0.843 with 1, 2 and 3
-MAX_TRANSCRIPT_S = 300.0  # a transcript is aligned in one piece, for a line, not a whole recording (287 s of
-                          # speech took 31 CPU s and peaked at 2.2 GB)
 PARTING = [FACE_CHANNELS.index(c) for c in ("mouthLowerDownLeft", "mouthLowerDownRight", "mouthUpperUpLeft",
                                             "mouthUpperUpRight", "mouthFunnel")]  # they open the lips whatever the jaw
 
@@ -149,40 +148,6 @@ def sealed(face: np.ndarray, samples: np.ndarray, recognizer: str = "phones",
     return seal_lips(face, weights), weights
 
 
-class TranscriptError(ValueError):
-    """A transcript that cannot be used; the message says why and what to do."""
-
-
-def transcript_words(text: str) -> list[str]:
-    """The words of an English transcript as the aligner's dictionary spells them (lower case; hyphens and
-    punctuation split words). Raises TranscriptError naming any word the dictionary lacks."""
-    words = re.findall(r"[a-z0-9']+", text.lower().replace("\u2019", "'"))
-    words = [w.strip("'") for w in words if w.strip("'")]
-    if not words:
-        raise TranscriptError("the transcript has no words: type the line's text, or clear it to seal from the audio")
-    known = cmu_dictionary()
-    unknown = sorted({w for w in words if w not in known})
-    if unknown:
-        raise TranscriptError(f"transcript words not in the English dictionary: {', '.join(unknown)}. Write them "
-                              "as they sound in dictionary words (numbers as words, e.g. 'ten'), or clear the transcript")
-    return words
-
-
-def align_transcript(samples: np.ndarray, text: str) -> list[Segment]:
-    """The phones of `text` force-aligned to 16 kHz mono speech, as (phone, first frame, last frame) at 100 fps;
-    pauses PAU. Raises TranscriptError when the text cannot be aligned to the audio."""
-    words = transcript_words(text)
-    if len(samples) > MAX_TRANSCRIPT_S * SAMPLE_RATE:
-        raise TranscriptError(f"a transcript is aligned for a line of up to {MAX_TRANSCRIPT_S:.0f} s, and this audio "
-                              f"is {len(samples) / SAMPLE_RATE:.0f} s: split it into lines, or clear the transcript")
-    try:
-        phones, _ = align_pocketsphinx(samples, " ".join(words))
-    except RuntimeError as e:
-        raise TranscriptError("the transcript could not be aligned to the audio: check that it is this line's "
-                              "text") from e
-    return [(p.upper(), round(s * FRAMES_PER_S), round(e * FRAMES_PER_S) - 1) for s, e, p in phones]
-
-
 def seal_weights(samples: np.ndarray, n_frames: int, recognizer: str = "phones",
                  transcript: str | None = None) -> np.ndarray:
     """(n_frames,) how far to seal each frame: 1 inside a /p b m/, EDGE_SEAL next to one, else 0; with a
@@ -190,7 +155,8 @@ def seal_weights(samples: np.ndarray, n_frames: int, recognizer: str = "phones",
     if recognizer not in RECOGNIZERS:
         raise ValueError(f"unknown recognizer {recognizer!r}: use one of {', '.join(RECOGNIZERS)}")
     if transcript:
-        segments = align_transcript(samples, transcript)
+        segments = [(p.upper(), round(s * FRAMES_PER_S), round(e * FRAMES_PER_S) - 1)
+                    for s, e, p in align_transcript(samples, transcript)]
     else:
         segments = recognize(samples) if recognizer == "phones" else recognize_words(samples)
     inside = bilabial_frames(segments, n_frames)

@@ -20,7 +20,7 @@ class VOICE2FACE_OT_generate_lipsync(bpy.types.Operator):
 
     def execute(self, context):
         from ..core.audio import AudioError  # torch-dependent modules load on first use, not at register
-        from ..core.lip_seal import TranscriptError
+        from ..core.transcript import TranscriptError
         from ..weights_io.bundle import BundleError
         from .lipsync import generate_for_strip
         try:

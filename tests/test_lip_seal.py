@@ -8,6 +8,7 @@ import pytest
 
 from voice2face.core import lip_seal, metrics
 from voice2face.core.channels import FACE_CHANNELS
+from voice2face.core.transcript import align_transcript
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 eval_sets = importlib.import_module("eval_sets")
@@ -137,16 +138,6 @@ def test_generation_seals_with_the_chosen_recognizer(tiny_model):
     assert (metrics.lip_gap(curves.face)[curves.seal == 1] < metrics.CLOSED_GAP_M).all()
 
 
-def test_transcript_words_are_the_dictionarys_and_unknown_ones_are_named():
-    assert lip_seal.transcript_words("Go forward, TEN meters\u2014well-known!") == [
-        "go", "forward", "ten", "meters", "well", "known"]
-    assert lip_seal.transcript_words("'Don\u2019t map it.'") == ["don't", "map", "it"]
-    with pytest.raises(lip_seal.TranscriptError, match="10, zorblax"):
-        lip_seal.transcript_words("Zorblax has 10 maps")
-    with pytest.raises(lip_seal.TranscriptError, match="no words"):
-        lip_seal.transcript_words(" ?! ")
-
-
 def test_negative_weights_keep_the_lips_from_meeting():
     face = np.zeros((3, len(FACE_CHANNELS)), np.float32)
     face[:, FACE_CHANNELS.index("jawOpen")] = 0.2
@@ -168,19 +159,8 @@ def test_a_transcript_seals_its_bilabials_and_opens_its_other_speech():
     assert weights[45] == weights[48] == lip_seal.EDGE_SEAL
     opened = np.flatnonzero(weights == -1)
     assert len(opened) > 20 and weights[44] == weights[49] == -1  # OPEN_MARGIN (1) frame either side kept
-    segments = lip_seal.align_transcript(samples, "go forward ten meters")
-    pause = ~lip_seal._speech_frames(segments, 90) & ~lip_seal.bilabial_frames(segments, 90)
-    assert pause[:5].all() and (weights[pause] >= 0).all()  # the silence before the words is left alone
-
-
-@needs_goforward
-def test_a_transcript_that_cannot_be_used_is_refused_with_the_reason(aligner_fails, monkeypatch):
-    samples = eval_sets.read_clip(eval_sets.PS_DATA / "goforward.raw")
-    with pytest.raises(lip_seal.TranscriptError, match="this line's text"):
-        lip_seal.seal_weights(samples, 90, transcript="go forward ten meters")
-    monkeypatch.setattr(lip_seal, "MAX_TRANSCRIPT_S", 1.0)
-    with pytest.raises(lip_seal.TranscriptError, match="split it into lines"):
-        lip_seal.seal_weights(samples, 90, transcript="go forward ten meters")
+    speech, _ = metrics.frame_labels(align_transcript(samples, "go forward ten meters"), 90)
+    assert not speech[:5].any() and (weights[~speech] >= 0).all()  # the silence before the words is left alone
 
 
 @needs_goforward

@@ -1,0 +1,79 @@
+"""A dialogue line's English text -> the words of pocketsphinx's dictionary -> their phones, force-aligned.
+
+Game dialogue comes with its script, so the lip seals can follow the text instead of a recognizer's guess
+(`lip_seal.seal_weights`). Numbers written in digits are spelled out; any other word the dictionary lacks
+(a made-up name) is refused with the word named, because the aligner has no pronunciation for it.
+bpy-free.
+"""
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+from .audio import SAMPLE_RATE
+from .pocketsphinx_align import align_pocketsphinx, cmu_dictionary
+from .real_clip import Segment
+
+MAX_SECONDS = 300.0  # aligned in one piece, for a line, not a whole recording (287 s of speech took 31 CPU s
+                     # and peaked at 2.2 GB)
+ONES = ("zero one two three four five six seven eight nine ten eleven twelve thirteen fourteen fifteen sixteen "
+        "seventeen eighteen nineteen").split()
+TENS = "_ _ twenty thirty forty fifty sixty seventy eighty ninety".split()
+SCALES = ((10 ** 9, "billion"), (10 ** 6, "million"), (1000, "thousand"), (100, "hundred"))
+
+
+class TranscriptError(ValueError):
+    """A transcript that cannot be used; the message says why and what to do."""
+
+
+def spell_number(n: int) -> str:
+    """A non-negative integer in words, as it is usually read ("two hundred forty five")."""
+    if n < 20:
+        return ONES[n]
+    if n < 100:
+        return TENS[n // 10] + ("" if n % 10 == 0 else " " + ONES[n % 10])
+    for size, name in SCALES:
+        if n >= size:
+            rest = n % size
+            return f"{spell_number(n // size)} {name}" + (f" {spell_number(rest)}" if rest else "")
+    raise AssertionError(n)
+
+
+def _spell_digits(text: str) -> str:
+    """Digits as words: "1,500" -> "one thousand five hundred", "2.5" -> "two point five"."""
+    def number(m: re.Match) -> str:
+        whole, _, frac = m.group(0).replace(",", "").partition(".")
+        words = spell_number(int(whole))
+        return words + (" point " + " ".join(ONES[int(d)] for d in frac) if frac else "")
+    return re.sub(r"\d{1,3}(?:,\d{3})+(?:\.\d+)?|\d+(?:\.\d+)?", lambda m: f" {number(m)} ", text)
+
+
+def transcript_words(text: str) -> list[str]:
+    """The words of an English transcript as the dictionary spells them (lower case; hyphens and punctuation
+    split words; digits spelled out). Raises TranscriptError naming any word the dictionary lacks."""
+    words = re.findall(r"[a-z0-9']+", _spell_digits(text.lower().replace("\u2019", "'")))
+    words = [w.strip("'") for w in words if w.strip("'")]
+    if not words:
+        raise TranscriptError("the transcript has no words: type the line's text, or clear it to seal from the audio")
+    known = cmu_dictionary()
+    unknown = sorted({w for w in words if w not in known})
+    if unknown:
+        raise TranscriptError(f"transcript words not in the English dictionary: {', '.join(unknown)}. Write them "
+                              "as they sound in dictionary words, or clear the transcript")
+    return words
+
+
+def align_transcript(samples: np.ndarray, text: str) -> list[Segment]:
+    """The phones of `text` force-aligned to 16 kHz mono speech, as (start_s, end_s, phone) in the project's
+    names, pauses "pau". Raises TranscriptError when the text cannot be used or aligned to the audio."""
+    words = transcript_words(text)
+    if len(samples) > MAX_SECONDS * SAMPLE_RATE:
+        raise TranscriptError(f"a transcript is aligned for a line of up to {MAX_SECONDS:.0f} s, and this audio "
+                              f"is {len(samples) / SAMPLE_RATE:.0f} s: split it into lines, or clear the transcript")
+    try:
+        phones, _ = align_pocketsphinx(samples, " ".join(words))
+    except RuntimeError as e:
+        raise TranscriptError("the transcript could not be aligned to the audio: check that it is this line's "
+                              "text") from e
+    return phones
