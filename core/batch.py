@@ -95,8 +95,9 @@ def parse_manifest(path: str | os.PathLike) -> tuple[list[Line], list[Problem]]:
     """Lines of a CSV manifest and the problems of its bad rows (which are left out).
 
     Columns: line_id, audio, target (optional), preset (optional), text (optional: the line's
-    transcript). A header row naming them is optional (without one, that column order is assumed). Relative audio paths are relative to
-    the manifest's folder. Blank lines and lines starting with '#' are ignored.
+    transcript). A header row naming them is optional (without one, that column order is
+    assumed). Relative audio paths are relative to the manifest's folder. Blank lines and lines
+    starting with '#' are ignored.
     """
     path = Path(path)
     base = path.resolve().parent

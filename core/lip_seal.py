@@ -19,9 +19,9 @@ better (README "Measured"), so it is the user's choice, not the default.
 
 A transcript (the line's English text, as game dialogue has; `core/transcript.py`) replaces both: its words
 are force-aligned, the lips are sealed on their P, B and M, and kept from meeting on the frames aligned to
-the other speech phones, more than OPEN_MARGIN frames from a seal (the cVAE's own closures there are false ones). From
-recognized phones that opening lowered every language of the development set; from a known text it
-raised it (README "Measured").
+the other speech phones more than OPEN_MARGIN frames from a seal (the cVAE's own closures there are false
+ones). From recognized phones that opening lowered every language of the development set; from a known
+text it raised it (README "Measured").
 bpy-free.
 """
 from __future__ import annotations
@@ -132,10 +132,15 @@ def recognize_words(samples: np.ndarray) -> list[Segment]:
 
 def bilabial_frames(recognized: list[Segment], n_frames: int) -> np.ndarray:
     """Animation frames (at FPS) whose time lies inside a recognized P, B or M."""
+    return _frames_inside(recognized, n_frames, BILABIAL_PHONES.__contains__)
+
+
+def _frames_inside(segments: list[Segment], n_frames: int, keep) -> np.ndarray:
+    """Animation frames (at FPS) whose time lies inside a segment whose phone `keep` accepts."""
     t = np.arange(n_frames) / FPS * FRAMES_PER_S
     out = np.zeros(n_frames, bool)
-    for phone, first, last in recognized:
-        if phone in BILABIAL_PHONES:
+    for phone, first, last in segments:
+        if keep(phone):
             out |= (t >= first) & (t < last + 1)
     return out
 
@@ -165,18 +170,9 @@ def seal_weights(samples: np.ndarray, n_frames: int, recognizer: str = "phones",
     weights = np.maximum(weights, edges)
     if transcript:
         near = np.convolve(inside, np.ones(2 * OPEN_MARGIN + 1), "same") > 0
-        weights[_speech_frames(segments, n_frames) & ~near] = -1.0
+        other_speech = _frames_inside(segments, n_frames, lambda p: p not in BILABIAL_PHONES and not is_silence(p))
+        weights[other_speech & ~near] = -1.0
     return weights.astype(np.float32)
-
-
-def _speech_frames(segments: list[Segment], n_frames: int) -> np.ndarray:
-    """Animation frames whose time lies inside a segment's phone other than a pause or a /p b m/."""
-    t = np.arange(n_frames) / FPS * FRAMES_PER_S
-    out = np.zeros(n_frames, bool)
-    for phone, first, last in segments:
-        if phone not in BILABIAL_PHONES and not is_silence(phone):
-            out |= (t >= first) & (t < last + 1)
-    return out
 
 
 def seal_lips(face: np.ndarray, weights: np.ndarray) -> np.ndarray:

@@ -169,6 +169,7 @@ def test_generation_seals_on_the_transcript(tiny_model):
 
     samples = eval_sets.read_clip(eval_sets.PS_DATA / "goforward.raw")
     curves = generate(tiny_model, samples, transcript="go forward ten meters")
-    assert np.array_equal(curves.seal, lip_seal.seal_weights(samples, len(curves.face), transcript="go forward ten meters"))
+    text = "go forward ten meters"
+    assert np.array_equal(curves.seal, lip_seal.seal_weights(samples, len(curves.face), transcript=text))
     assert (metrics.lip_gap(curves.face)[curves.seal == 1] < metrics.CLOSED_GAP_M).all()
     assert (metrics.lip_gap(curves.face)[curves.seal == -1] > metrics.CLOSED_GAP_M).all()
