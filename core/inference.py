@@ -227,8 +227,9 @@ def rig_curves(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None
     frequency stacks run once per 8 ms bin the chunk's windows reach, the time stacks once per
     window, the LSTMs over 3 window codes per frame, and the folded output layers (see
     `FoldedHeads`). Memory is bounded by the chunk, not the clip, and chunking does not change
-    the result. Then the lips are sealed where `recognizer` hears /p b m/, or where a `transcript`
-    aligns them (`lip_seal.seal_weights`).
+    the result. The lips are sealed where `recognizer` hears /p b m/, or where a `transcript` aligns
+    them (`lip_seal.seal_weights`); those weights come first, so a transcript that cannot be used is
+    refused before the network runs.
     `timings` (a dict), if given, accumulates CPU seconds for "features", "network", "mesh2rig"
     and "phones" (the recognizer and the seal).
     """
@@ -245,6 +246,8 @@ def rig_curves(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None
     face = np.empty((n_frames, model.face_m2r.n_channels), np.float32)
     tongue = np.empty((n_frames, model.tongue_m2r.coef.shape[1]), np.float32)
     clock.lap("features")
+    seal = lip_seal.seal_weights(samples, n_frames, recognizer, transcript)
+    clock.lap("phones")
     for lo in range(0, n_frames, chunk):
         hi = min(n_frames, lo + chunk)
         win = windows[lo:hi + k - 1]
@@ -261,6 +264,6 @@ def rig_curves(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None
         proj = hidden[1].double().numpy() @ fold.tongue_w + fold.tongue_b
         tongue[lo:hi] = np.clip(_tongue_from_projection(model.tongue_m2r, proj), 0, 1)
         clock.lap("mesh2rig")
-    face, seal = lip_seal.sealed(face, samples, recognizer, transcript)
+    face = lip_seal.seal_lips(face, seal)
     clock.lap("phones")
     return RigCurves(face, tongue, seal)

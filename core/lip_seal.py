@@ -125,9 +125,13 @@ def recognize_words(samples: np.ndarray) -> list[Segment]:
         except RuntimeError:
             out += [(phone, first + start, first + end) for phone, start, end in recognize(part)]
             continue
-        out += [(p.upper(), first + round(s * FRAMES_PER_S), first + round(e * FRAMES_PER_S) - 1)
-                for s, e, p in phones]
+        out += _segments(phones, first)
     return out
+
+
+def _segments(phones: list[tuple[float, float, str]], first: int = 0) -> list[Segment]:
+    """An aligner's (start_s, end_s, phone) as (PHONE, first frame, last frame) at 100 fps, from frame `first`."""
+    return [(p.upper(), first + round(s * FRAMES_PER_S), first + round(e * FRAMES_PER_S) - 1) for s, e, p in phones]
 
 
 def bilabial_frames(recognized: list[Segment], n_frames: int) -> np.ndarray:
@@ -160,8 +164,7 @@ def seal_weights(samples: np.ndarray, n_frames: int, recognizer: str = "phones",
     if recognizer not in RECOGNIZERS:
         raise ValueError(f"unknown recognizer {recognizer!r}: use one of {', '.join(RECOGNIZERS)}")
     if transcript:
-        segments = [(p.upper(), round(s * FRAMES_PER_S), round(e * FRAMES_PER_S) - 1)
-                    for s, e, p in align_transcript(samples, transcript)]
+        segments = _segments(align_transcript(samples, transcript))
     else:
         segments = recognize(samples) if recognizer == "phones" else recognize_words(samples)
     inside = bilabial_frames(segments, n_frames)

@@ -7,10 +7,11 @@ INPUT is a folder (every audio file under it; line id = path without suffix; a .
 same name beside it is the line's transcript) or a CSV manifest with columns
 line_id,audio[,target[,preset[,text]]] (header optional; relative paths are relative to the
 manifest; text = the line's transcript). A line with an English transcript is sealed on its
-force-aligned p, b, m instead of --lip-seals' recognizer. Per line it writes OUT/curves/<line id>.json (docs/curve_format.md) and keys an
-Action 'V2F_<line id>' (fake user) on the target; the Actions are saved in OUT/lines.blend (with
---shard i/N: OUT/blend/shard-i-of-N.blend). A rerun skips lines whose audio, model and preset
-are unchanged. A bad line is reported and skipped; the exit status is 1 if any line failed.
+force-aligned p, b, m instead of --lip-seals' recognizer. Per line it writes
+OUT/curves/<line id>.json (docs/curve_format.md) and keys an Action 'V2F_<line id>' (fake user)
+on the target; the Actions are saved in OUT/lines.blend (with --shard i/N:
+OUT/blend/shard-i-of-N.blend). A rerun skips lines whose audio, model, preset, lip seals and
+transcript are unchanged. A bad line is reported and skipped; the exit status is 1 if any line failed.
 
   --workers N    N processes on this machine (results identical to 1 process)
   --shard i/N    only every N-th line from the i-th (0-based): one job of a cluster array.
