@@ -491,6 +491,7 @@ def generate_line(line: Line, model, style, preset: str, model_fp: str, out: Pat
     """
     from . import channels
     from .audio import SAMPLE_RATE, AudioError, load_audio
+    from .english_words import RecognizerError
     from .inference import rig_curves
     from .transcript import TranscriptError
 
@@ -511,7 +512,7 @@ def generate_line(line: Line, model, style, preset: str, model_fp: str, out: Pat
                     "preset_z": style_fingerprint(style), "curves": path.relative_to(out).as_posix(),
                     "curves_sha1": hashlib.sha1(data).hexdigest(), "seconds": seconds})
         return seconds, None
-    except (AudioError, TranscriptError) as e:
+    except (AudioError, TranscriptError, RecognizerError) as e:
         return 0.0, Problem(line.id, where, str(e))
     except MemoryError:
         return 0.0, Problem(line.id, where, "out of memory")

@@ -11,11 +11,11 @@ the channels that part the lips (lower lip down, upper lip up, funnel) are taken
 and the rest stay the cVAE's. The frame either side gets half a seal so the lips do not snap shut.
 
 Two recognizers (`RECOGNIZERS`): "phones", the phone search above, for any language; and "english_words"
-for English dialogue: pocketsphinx's word search with its en-us language model, the words then
-force-aligned for their phones. On English it seals more /p b m/ at the right time (closure F1 on
-held-out TTS 0.822 against 0.793, real English 0.783 against 0.639), but it costs about 1 CPU s per audio
-s against 0.13 for the phone search measured alongside, and on speech in other languages it is no
-better (README "Measured"), so it is the user's choice, not the default.
+for English dialogue: the words Whisper tiny.en hears (`english_words.py`), force-aligned for their phones
+by pocketsphinx and then sealed as a transcript is (below). On English it seals more /p b m/ at the right
+time and fewer elsewhere, but it costs several times the phone search's CPU time, and on speech in other
+languages it hears English words that are not there (README "Measured"), so it is the user's choice, not
+the default.
 
 A transcript (the line's English text, as game dialogue has; `core/transcript.py`) replaces both: its words
 are force-aligned, the lips are sealed on their P, B and M, and kept from meeting on the frames aligned to
@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import functools
 import os
-import re
 import tempfile
 import threading
 
@@ -36,6 +35,7 @@ import numpy as np
 
 from .audio import SAMPLE_RATE
 from .channels import FACE_CHANNELS, FPS
+from .english_words import heard_words
 from .performance import CLOSE, JAW, PRESS, seal_to_mouth_close
 from .phonemes import is_silence
 from .pocketsphinx_align import align_pocketsphinx, decode_utterance, pcm16
@@ -56,12 +56,14 @@ PARTING = [FACE_CHANNELS.index(c) for c in ("mouthLowerDownLeft", "mouthLowerDow
 
 RECOGNIZERS = ("phones", "english_words")
 Segment = tuple[str, int, int]  # phone, first and last recognizer frame (inclusive)
-_LOCK = threading.Lock()        # the cached decoders, each used by one caller at a time
+_LOCK = threading.Lock()        # the cached decoder, used by one caller at a time
 
 
-def _new_decoder(**search):
-    """The acoustic model's own front-end settings but for its noise removal, whose noise estimate carries
-    over from one utterance to the next: with it, a clip's phones depended on the clip decoded before."""
+@functools.cache
+def _decoder(language_weight: float):
+    """The phone search (allphone, the en-us phone n-gram) with the acoustic model's own front-end settings
+    but for its noise removal, whose noise estimate carries over from one utterance to the next: with it, a
+    clip's phones depended on the clip decoded before."""
     from pocketsphinx import Decoder, get_model_path
 
     models = get_model_path()
@@ -71,23 +73,8 @@ def _new_decoder(**search):
         path = os.path.join(tmp, "feat.params")
         with open(path, "w", encoding="ascii") as f:
             f.writelines(params + ["-remove_noise no\n"])
-        return Decoder(featparams=path, loglevel="FATAL", samprate=SAMPLE_RATE, **search)
-
-
-@functools.cache
-def _decoder(language_weight: float):
-    """The phone search (allphone, the en-us phone n-gram)."""
-    from pocketsphinx import get_model_path
-
-    phone_lm = os.path.join(get_model_path(), "en-us", "en-us-phone.lm.bin")
-    return _new_decoder(allphone=phone_lm, lw=language_weight, beam=BEAM, pbeam=BEAM)
-
-
-@functools.cache
-def _word_decoder():
-    """The word search with pocketsphinx's default en-us language model, dictionary and beams (narrower
-    beams, 1e-30 / 1e-20, ran 6x faster but heard English /p b m/ barely better than the phone search)."""
-    return _new_decoder()
+        return Decoder(featparams=path, loglevel="FATAL", samprate=SAMPLE_RATE, lw=language_weight, beam=BEAM,
+                       pbeam=BEAM, allphone=os.path.join(models, "en-us", "en-us-phone.lm.bin"))
 
 
 def recognize(samples: np.ndarray, language_weight: float = LANGUAGE_WEIGHT) -> list[Segment]:
@@ -105,25 +92,22 @@ def recognize(samples: np.ndarray, language_weight: float = LANGUAGE_WEIGHT) -> 
 
 
 def recognize_words(samples: np.ndarray) -> list[Segment]:
-    """The phones of the words the word search hears in 16 kHz mono English speech, force-aligned, as
-    (phone, first frame, last frame) at 100 fps; pauses PAU (SIL). Long audio goes in PIECE_S pieces; a piece
-    whose words the aligner cannot place gets the phone search's phones instead of no seals."""
+    """The phones of the English words Whisper hears in 16 kHz mono speech (`english_words`), force-aligned,
+    as (phone, first frame, last frame) at 100 fps; pauses PAU (SIL). Long audio goes in PIECE_S pieces; a
+    piece whose words the aligner cannot place gets the phone search's P, B and M instead, so it is sealed as
+    "phones" seals it and none of it is opened."""
     piece = int(PIECE_S * SAMPLE_RATE)
     out: list[Segment] = []
     for lo in range(0, max(len(samples), 1), piece):
         part = samples[lo:lo + piece]
-        with _LOCK:
-            decoder = _word_decoder()
-            decode_utterance(decoder, pcm16(part))
-            words = [re.sub(r"\(\d+\)$", "", s.word) for s in decoder.seg()]
-        words = [w for w in words if not w.startswith(("<", "["))]  # <s>, <sil>, [NOISE]: not words
+        words = heard_words(part)
         if not words:
             continue
         first = lo * FRAMES_PER_S // SAMPLE_RATE
         try:
             phones, _ = align_pocketsphinx(part, " ".join(words))
         except RuntimeError:
-            out += [(phone, first + start, first + end) for phone, start, end in recognize(part)]
+            out += [(p, first + start, first + end) for p, start, end in recognize(part) if p in BILABIAL_PHONES]
             continue
         out += _segments(phones, first)
     return out
@@ -160,7 +144,8 @@ def sealed(face: np.ndarray, samples: np.ndarray, recognizer: str = "phones",
 def seal_weights(samples: np.ndarray, n_frames: int, recognizer: str = "phones",
                  transcript: str | None = None) -> np.ndarray:
     """(n_frames,) how far to seal each frame: 1 inside a /p b m/, EDGE_SEAL next to one, else 0; with a
-    transcript, -1 on the frames it aligns to other speech phones, more than OPEN_MARGIN from a seal."""
+    transcript or heard English words, -1 on the frames aligned to other speech phones, more than
+    OPEN_MARGIN from a seal."""
     if recognizer not in RECOGNIZERS:
         raise ValueError(f"unknown recognizer {recognizer!r}: use one of {', '.join(RECOGNIZERS)}")
     if transcript:
@@ -171,7 +156,7 @@ def seal_weights(samples: np.ndarray, n_frames: int, recognizer: str = "phones",
     weights = inside.astype(np.float32)
     edges = np.maximum(np.r_[weights[1:], 0.0], np.r_[0.0, weights[:-1]]) * EDGE_SEAL
     weights = np.maximum(weights, edges)
-    if transcript:
+    if transcript or recognizer == "english_words":
         near = np.convolve(inside, np.ones(2 * OPEN_MARGIN + 1), "same") > 0
         other_speech = _frames_inside(segments, n_frames, lambda p: p not in BILABIAL_PHONES and not is_silence(p))
         weights[other_speech & ~near] = -1.0

@@ -16,6 +16,9 @@ from .real_clip import Segment
 
 ALIGN_SILPROB = 1.0  # pocketsphinx's optional-silence prior between words (its default 0.005 misses
                      # most commas' pauses: 3 of 9 on flite clips, against 9 of 9 and none spurious at 1.0)
+WIDE_BEAMS = {"beam": 1e-80, "wbeam": 1e-60, "pbeam": 1e-80}  # the retry when the default beams (1e-48) prune the
+                     # text's one path away: 10 of 210 corpus English validation lines failed with their own text,
+                     # 3 with the retry
 
 
 def pcm16(samples: np.ndarray) -> bytes:
@@ -56,12 +59,19 @@ def align_pocketsphinx(samples: np.ndarray, text: str, silprob: float = ALIGN_SI
     from pocketsphinx import Decoder
 
     pcm = pcm16(samples)
-    decoder = Decoder(lm=None, bestpath=False, loglevel="FATAL", samprate=SR, silprob=silprob)
-    decoder.set_align_text(text)
-    decode_utterance(decoder, pcm)        # first pass: word segmentation
-    decoder.set_alignment()
-    decode_utterance(decoder, pcm)        # second pass: phone and state durations
-    alignment = decoder.get_alignment()
+    alignment = None
+    for beams in ({}, WIDE_BEAMS):  # the default beams first: where they find a path, it stays as it was
+        decoder = Decoder(lm=None, bestpath=False, loglevel="FATAL", samprate=SR, silprob=silprob, **beams)
+        decoder.set_align_text(text)
+        decode_utterance(decoder, pcm)        # first pass: word segmentation
+        try:
+            decoder.set_alignment()           # raises where the first pass found no path
+        except RuntimeError:
+            continue
+        decode_utterance(decoder, pcm)        # second pass: phone and state durations
+        alignment = decoder.get_alignment()
+        if alignment is not None:
+            break
     if alignment is None:
         raise RuntimeError(f"pocketsphinx could not align {text!r}")
     frame_s = 1.0 / 100  # pocketsphinx's default 100 frames per second

@@ -49,11 +49,16 @@ def _spell_digits(text: str) -> str:
     return re.sub(r"\d{1,3}(?:,\d{3})+(?:\.\d+)?|\d+(?:\.\d+)?", lambda m: f" {number(m)} ", text)
 
 
-def transcript_words(text: str) -> list[str]:
-    """The words of an English transcript as the dictionary spells them (lower case; hyphens and punctuation
-    split words; digits spelled out). Raises TranscriptError naming any word the dictionary lacks."""
+def spoken_words(text: str) -> list[str]:
+    """The words of English text as the dictionary would spell them (lower case; hyphens and punctuation
+    split words; digits spelled out), whether or not the dictionary has them."""
     words = re.findall(r"[a-z0-9']+", _spell_digits(text.lower().replace("\u2019", "'")))
-    words = [w.strip("'") for w in words if w.strip("'")]
+    return [w.strip("'") for w in words if w.strip("'")]
+
+
+def transcript_words(text: str) -> list[str]:
+    """`spoken_words` of a transcript. Raises TranscriptError naming any word the dictionary lacks."""
+    words = spoken_words(text)
     if not words:
         raise TranscriptError("the transcript has no words: type the line's text, or clear it to seal from the audio")
     known = cmu_dictionary()

@@ -20,12 +20,13 @@ class VOICE2FACE_OT_generate_lipsync(bpy.types.Operator):
 
     def execute(self, context):
         from ..core.audio import AudioError  # torch-dependent modules load on first use, not at register
+        from ..core.english_words import RecognizerError
         from ..core.transcript import TranscriptError
         from ..weights_io.bundle import BundleError
         from .lipsync import generate_for_strip
         try:
             result = generate_for_strip(context, self.strip)
-        except (LookupError, AudioError, BundleError, TranscriptError) as err:
+        except (LookupError, AudioError, BundleError, TranscriptError, RecognizerError) as err:
             self.report({"ERROR"}, str(err))
             return {"CANCELLED"}
         self.report({"INFO"}, result.summary())

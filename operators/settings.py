@@ -133,8 +133,9 @@ class VOICE2FACE_PG_settings(bpy.types.PropertyGroup):
     lip_seals: EnumProperty(
         name="Lip Seals", default="PHONES",
         items=[("PHONES", "Any Language", "Seal the lips where a phone recognizer hears p, b or m: fast, any language"),
-               ("ENGLISH_WORDS", "English", "Seal the lips on the p, b and m of the English words a word recognizer "
-                                            "hears: better closures on English, about 1 CPU second per audio second")],
+               ("ENGLISH_WORDS", "English", "Seal the lips on the p, b and m of the English words Whisper hears, "
+                                            "and keep them apart on the words' other sounds: better closures on "
+                                            "English, several times the CPU time, wrong on other languages")],
         description="Which recognizer's p, b and m press the lips together")
     scene_presets: CollectionProperty(type=VOICE2FACE_PG_style_preset)
     active_preset: IntProperty(name="Active Preset", default=0)

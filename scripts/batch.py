@@ -65,7 +65,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--preset", default="neutral", help="style preset for lines without one (default neutral)")
     ap.add_argument("--lip-seals", default="phones", choices=("phones", "english_words"),
                     help="whose p, b, m seal the lips: a phone recognizer, any language (default), or the words of "
-                         "an English word recognizer (better closures on English, about 1 CPU s per audio s)")
+                         "Whisper tiny.en hears, aligned (better closures on English, several times the CPU time)")
     ap.add_argument("--model", default="", help="model bundle folder (default: the bundled model)")
     ap.add_argument("--workers", type=int, default=1, help="processes on this machine (default 1)")
     ap.add_argument("--shard", default="", help="i/N: process only shard i of N (0-based), for cluster arrays")

@@ -249,8 +249,9 @@ def _corrupt(path):
 
 
 @pytest.mark.parametrize("case", ["no_strip", "color_strip", "no_head", "head_without_channels",
-                                  "corrupt_audio", "missing_audio", "silent_audio", "unknown_transcript_word"])
-def test_refused_inputs_say_why_and_change_nothing(scene, tmp_path, case):
+                                  "corrupt_audio", "missing_audio", "silent_audio", "unknown_transcript_word",
+                                  "english_seals_without_whisper"])
+def test_refused_inputs_say_why_and_change_nothing(scene, tmp_path, monkeypatch, case):
     head = add_head()
     wav = tmp_path / "line.wav"
     sf.write(wav, sf.read(SAMPLE)[0], 16000)
@@ -274,13 +275,18 @@ def test_refused_inputs_say_why_and_change_nothing(scene, tmp_path, case):
         wav.unlink()
     elif case == "silent_audio":
         sf.write(wav, np.zeros(32000, np.float32), 16000)
+    elif case == "english_seals_without_whisper":
+        from voice2face.core import english_words
+        scene.voice2face.lip_seals = "ENGLISH_WORDS"
+        monkeypatch.setitem(sys.modules, "faster_whisper", None)  # as if not installed
+        english_words._model.cache_clear()
     before = snapshot()
     with pytest.raises(RuntimeError) as err:
         generate(target)
     words = {"no_strip": "sound strip", "color_strip": "not a sound strip", "no_head": "No head",
              "head_without_channels": "none of the model's channels", "corrupt_audio": "line.wav",
              "missing_audio": "does not exist", "silent_audio": "silence",
-             "unknown_transcript_word": "zorblax"}[case]
+             "unknown_transcript_word": "zorblax", "english_seals_without_whisper": "Install Dependencies"}[case]
     assert words in str(err.value)
     assert snapshot() == before
 

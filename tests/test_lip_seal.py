@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from voice2face.core import lip_seal, metrics
+from voice2face.core import english_words, lip_seal, metrics
 from voice2face.core.channels import FACE_CHANNELS
 from voice2face.core.transcript import align_transcript
 
@@ -100,14 +100,32 @@ def test_generation_seals_the_recognized_frames_even_after_a_style_correction(ti
 
 
 @needs_goforward
-def test_the_english_word_recognizer_seals_the_m_of_meters():
-    # "go forward ten meters": the phone search hears no M here; the words, aligned, put it where the
-    # transcript's forced alignment does (1.53-1.59 s)
+def test_the_english_word_recognizer_seals_the_m_of_meters_and_opens_the_other_words():
+    # "go forward ten meters": the phone search hears no M here; Whisper hears the words (the ten in
+    # words, as said), and aligned they put the M where the transcript's forced alignment does (1.53-1.59 s)
     samples = eval_sets.read_clip(eval_sets.PS_DATA / "goforward.raw")
+    assert english_words.heard_words(samples) == ["go", "forward", "ten", "meters"]
     bilabials = [(first, last) for p, first, last in lip_seal.recognize_words(samples) if p in lip_seal.BILABIAL_PHONES]
     assert len(bilabials) == 1 and abs(bilabials[0][0] - 153) <= 2 and abs(bilabials[0][1] - 158) <= 2
     weights = lip_seal.seal_weights(samples, 90, "english_words")
     assert np.flatnonzero(weights == 1).tolist() == [46, 47]  # 30 fps frames at 1.533 and 1.567 s
+    assert np.array_equal(weights, lip_seal.seal_weights(samples, 90, transcript="go forward ten meters"))
+
+
+@needs_goforward
+def test_long_audio_is_heard_in_pieces_on_one_timeline(monkeypatch):
+    samples = eval_sets.read_clip(eval_sets.PS_DATA / "goforward.raw")  # 2.8 s
+    monkeypatch.setattr(lip_seal, "PIECE_S", 1.5)
+    segs = lip_seal.recognize_words(samples)
+    assert all(a[2] <= b[1] for a, b in zip(segs, segs[1:]))  # in order across the piece boundary
+    assert segs[0][1] < 150 <= segs[-1][1] and segs[-1][2] < 285  # both pieces heard, on the clip's timeline
+
+
+def test_silence_and_noise_are_heard_as_no_words():
+    rng = np.random.default_rng(0)
+    for samples in (np.zeros(32000, np.float32), (0.05 * rng.standard_normal(48000)).astype(np.float32)):
+        assert english_words.heard_words(samples) == []
+        assert not lip_seal.seal_weights(samples, len(samples) * 30 // 16000, "english_words").any()
 
 
 @pytest.fixture
@@ -118,9 +136,22 @@ def aligner_fails(monkeypatch):
 
 
 @needs_goforward
-def test_words_the_aligner_cannot_place_fall_back_to_the_phone_search(aligner_fails):
-    samples = eval_sets.read_clip(eval_sets.PS_DATA / "goforward.raw")
-    assert lip_seal.recognize_words(samples) == lip_seal.recognize(samples)
+def test_words_the_aligner_cannot_place_are_sealed_by_the_phone_search(aligner_fails):
+    samples = eval_sets.read_clip(eval_sets.PS_DATA / "something.raw")  # "do something": an M the phone search hears
+    phone_bilabials = [s for s in lip_seal.recognize(samples) if s[0] in lip_seal.BILABIAL_PHONES]
+    assert phone_bilabials and lip_seal.recognize_words(samples) == phone_bilabials
+    weights = lip_seal.seal_weights(samples, 60, "english_words")
+    assert np.array_equal(weights, lip_seal.seal_weights(samples, 60, "phones"))  # sealed as phones seal, none opened
+
+
+def test_without_whisper_installed_english_seals_say_what_to_install(monkeypatch):
+    monkeypatch.setitem(sys.modules, "faster_whisper", None)  # import faster_whisper now raises ImportError
+    english_words._model.cache_clear()
+    try:
+        with pytest.raises(english_words.RecognizerError, match="faster-whisper.*Install Dependencies.*Any Language"):
+            lip_seal.seal_weights(np.zeros(16000, np.float32), 30, "english_words")
+    finally:
+        english_words._model.cache_clear()
 
 
 def test_an_unknown_recognizer_is_refused():

@@ -45,3 +45,20 @@ def test_a_transcript_that_cannot_be_used_is_refused_with_the_reason(monkeypatch
     monkeypatch.setattr(transcript, "MAX_SECONDS", 1.0)
     with pytest.raises(transcript.TranscriptError, match="split it into lines"):
         transcript.align_transcript(np.zeros(32000, np.float32), "go forward ten meters")
+
+
+FAST_LINE = Path(__file__).parent / "data" / "fast_line.wav"  # a fast espeak-ng line of the corpus (2.75 s)
+
+
+def test_a_fast_line_the_default_beams_lose_is_still_aligned(monkeypatch):
+    from voice2face.core import audio, pocketsphinx_align
+
+    samples = audio.load_audio(FAST_LINE)
+    text = "A tiny doctor moved every quiet beach."
+    phones = transcript.align_transcript(samples, text)
+    spoken = [p for _, _, p in phones if p != "pau"]
+    assert spoken[:3] == ["ah", "t", "ay"] and spoken[-3:] == ["b", "iy", "ch"]
+    assert 2.0 < next(s for s, _, p in phones if p == "b") < 2.75  # the b of "beach", near the end
+    monkeypatch.setattr(pocketsphinx_align, "WIDE_BEAMS", {})  # the default beams alone
+    with pytest.raises(transcript.TranscriptError, match="could not be aligned"):
+        transcript.align_transcript(samples, text)
