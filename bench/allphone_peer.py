@@ -24,8 +24,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import eval_sets  # noqa: E402  (also makes `voice2face` importable)
 from eval_lipsync import Tally  # noqa: E402
 
-from voice2face.core import features, metrics  # noqa: E402
-from voice2face.core.lip_seal import LANGUAGE_WEIGHT, bilabial_frames, recognize  # noqa: E402
+from voice2face.core.runtime import features
+from voice2face.core.training import metrics  # noqa: E402
+from voice2face.core.runtime.lip_seals import LANGUAGE_WEIGHT, bilabial_frames, recognize  # noqa: E402
 
 
 def score_set(items: list[eval_sets.EvalItem], lw: float) -> Tally:

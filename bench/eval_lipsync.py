@@ -37,10 +37,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import eval_sets  # noqa: E402  (also makes `voice2face` importable)
 
-from voice2face.core import channels, metrics  # noqa: E402
-from voice2face.core.inference import Voice2FaceModel, generate  # noqa: E402
-from voice2face.core.lip_seal import RECOGNIZERS  # noqa: E402
-from voice2face.core.transcript import TranscriptError  # noqa: E402
+from voice2face.core.head import channels
+from voice2face.core.training import metrics  # noqa: E402
+from voice2face.core.runtime.inference import Voice2FaceModel, generate  # noqa: E402
+from voice2face.core.runtime.lip_seals import RECOGNIZERS  # noqa: E402
+from voice2face.core.runtime.transcript import TranscriptError  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 BUNDLE_CANDIDATES = (ROOT / "weights_io" / "bundled", ROOT / "data" / "train" / "bundle")
@@ -109,9 +110,10 @@ def untrained_model(seed: int = 0) -> Voice2FaceModel:
     """The bundle architecture with random weights: for timing and plumbing, never for quality."""
     import torch
 
-    from voice2face.core import features, rig, template_head
-    from voice2face.core.models import CVAE, CVAEConfig, FaceMesh2Rig
-    from voice2face.core.tongue_mesh2rig import TongueMesh2Rig
+    from voice2face.core.runtime import features
+    from voice2face.core.head import rig, template_head
+    from voice2face.core.runtime.models import CVAE, CVAEConfig, FaceMesh2Rig
+    from voice2face.core.runtime.tongue_mesh2rig import TongueMesh2Rig
 
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)

@@ -54,10 +54,12 @@ except ImportError:
         (_LINK / "voice2face").symlink_to(_ROOT)
     sys.path.insert(0, str(_LINK))
 
-from voice2face.core import audio, corpus, features, performance, queen  # noqa: E402
-from voice2face.core import phonemes as ph  # noqa: E402
-from voice2face.core.files import write_atomic  # noqa: E402
-from voice2face.core.pocketsphinx_align import ALIGN_SILPROB, align_pocketsphinx  # noqa: E402
+from voice2face.core.runtime import audio, features
+from voice2face.core.corpus import build as corpus, coarticulation as performance
+from voice2face.core.corpus import acted_english as queen  # noqa: E402
+from voice2face.core.runtime.phones import BILABIALS, normalize  # noqa: E402
+from voice2face.core.runtime.files import write_atomic  # noqa: E402
+from voice2face.core.runtime.aligner import ALIGN_SILPROB, align_pocketsphinx  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CACHE = ROOT / "data" / "eval"
@@ -171,7 +173,7 @@ def parse_psdur(stdout: str) -> list[Segment]:
     for phone, end in re.findall(r"([A-Za-z#]+):(\d+(?:\.\d+)?)", stdout):
         end = float(end)
         if end > start:
-            segs.append((start, end, ph.normalize(phone)))
+            segs.append((start, end, normalize(phone)))
         start = max(start, end)
     return segs
 
@@ -443,13 +445,13 @@ def boundary_errors(truth: list[Segment], aligned: list[Segment]) -> np.ndarray:
 def spot_check(n_tts: int = 12, silprob: float = ALIGN_SILPROB) -> None:
     """Print word timings of the real clips, and measure the aligner where the truth is known:
     align flite's own audio to its text with pocketsphinx and compare to flite's exact timings."""
-    from voice2face.core import metrics
+    from voice2face.core.training import metrics
 
     for it in load("real"):
         if silprob != ALIGN_SILPROB:
             it.phones, it.words = align_pocketsphinx(it.samples, it.text, silprob)
         print(f"{it.id} ({it.duration_s:.2f} s): " + " ".join(f"{w}[{s:.2f}-{e:.2f}]" for s, e, w in it.words))
-        print("    /p b m/: " + " ".join(f"{p}[{s:.2f}-{e:.2f}]" for s, e, p in it.phones if p in ph.BILABIALS))
+        print("    /p b m/: " + " ".join(f"{p}[{s:.2f}-{e:.2f}]" for s, e, p in it.phones if p in BILABIALS))
     print(f"\npocketsphinx forced alignment of {n_tts} flite clips vs flite's exact timings:")
     errs, f1s, ev, pauses, found = [], [], [], 0, 0
     items = load("tts")
@@ -498,7 +500,7 @@ def main(argv: list[str] | None = None) -> None:
         folder = build(name, jobs=args.jobs, force=args.rebuild)
         items = load(name)
         print(f"{name}: {len(items)} clips, {sum(i.duration_s for i in items) / 60:.1f} min, "
-              f"{sum(p in ph.BILABIALS for i in items for _, _, p in i.phones)} /p b m/, "
+              f"{sum(p in BILABIALS for i in items for _, _, p in i.phones)} /p b m/, "
               f"{len({i.speaker for i in items})} speakers -> {folder}")
     if args.spot_check:
         spot_check(silprob=args.silprob)

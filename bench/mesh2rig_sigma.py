@@ -47,9 +47,11 @@ import eval_sets  # noqa: E402,F401  (makes `voice2face` importable)
 
 import torch  # noqa: E402
 
-from voice2face.core import channels, metrics, rig  # noqa: E402
-from voice2face.core.models import FaceMesh2Rig  # noqa: E402
-from voice2face.core.training import Mesh2RigTrainConfig, train_face_mesh2rig  # noqa: E402
+from voice2face.core.head import channels
+from voice2face.core.training import metrics
+from voice2face.core.head import rig  # noqa: E402
+from voice2face.core.runtime.models import FaceMesh2Rig  # noqa: E402
+from voice2face.core.training.train import Mesh2RigTrainConfig, train_face_mesh2rig  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SIGMAS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)  # paper Table 3
@@ -154,9 +156,9 @@ def _pbm_mask(npz: Path, n_frames: int) -> np.ndarray:
 def build_sets(corpus_dir: Path, data, model, gen_minutes: float, gt_frames: int, seed: int = 0,
                log=print) -> tuple[np.ndarray, np.ndarray, dict[str, EvalSet]]:
     """Training arrays and the two eval sets, all in the bundle's normalized units."""
-    from voice2face.core import audio
-    from voice2face.core.inference import decode_offsets, speech_inputs
-    from voice2face.core.train_cli import gold_arrays
+    from voice2face.core.runtime import audio
+    from voice2face.core.runtime.inference import decode_offsets, speech_inputs
+    from voice2face.core.training.cli import gold_arrays
 
     to_bundle = data.face_scale / model.face_scale  # corpus-normalized -> bundle-normalized
     x, y = gold_arrays(data.train, "face")
@@ -244,7 +246,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     log = (lambda _msg: None) if args.quiet else (lambda msg: print(time.strftime("%H:%M:%S"), msg, flush=True))
-    from voice2face.core.dataset import load_corpus
+    from voice2face.core.training.dataset import load_corpus
     from voice2face.weights_io.bundle import load_bundle
     sigmas = [float(s) for s in args.sigmas.split(",") if s.strip()]
     model = load_bundle(args.bundle)

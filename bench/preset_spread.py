@@ -22,11 +22,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import eval_lipsync  # noqa: E402
 import eval_sets  # noqa: E402
 
-from voice2face.core import rig  # noqa: E402
-from voice2face.core.dataset import Utterance, load_utterance  # noqa: E402
-from voice2face.core.inference import Voice2FaceModel  # noqa: E402
-from voice2face.core.latent import optimize_latent  # noqa: E402
-from voice2face.core.train_cli import neutral_clips  # noqa: E402
+from voice2face.core.head import rig  # noqa: E402
+from voice2face.core.training.dataset import Utterance, load_utterance  # noqa: E402
+from voice2face.core.runtime.inference import Voice2FaceModel  # noqa: E402
+from voice2face.core.runtime.style import optimize_latent  # noqa: E402
+from voice2face.core.training.cli import neutral_clips  # noqa: E402
 
 
 def neutral_lines(corpus: Path, model: Voice2FaceModel) -> list[Utterance]:

@@ -33,8 +33,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import eval_sets  # noqa: E402  (also makes `voice2face` importable)
 from eval_lipsync import Tally  # noqa: E402
 
-from voice2face.core import audio, features, metrics  # noqa: E402
-from voice2face.core.models import CVAEConfig, FrequencyStack, TimeStack, init_leaky  # noqa: E402
+from voice2face.core.runtime import audio, features
+from voice2face.core.training import metrics  # noqa: E402
+from voice2face.core.runtime.models import CVAEConfig, FrequencyStack, TimeStack, init_leaky  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 THRESHOLDS = (0.2, 0.3, 0.4, 0.5)

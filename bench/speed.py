@@ -92,8 +92,8 @@ def make_audio(n_short: int = 200, seed: int = 0) -> tuple[Path, list[Path]]:
 def per_frame_curves(model, samples: np.ndarray, z: np.ndarray, timings: dict, recognizer: str = "phones"):
     """The straightforward implementation: one frame at a time, each window from the features."""
     import torch
-    from voice2face.core import lip_seal
-    from voice2face.core.inference import RigCurves, speech_inputs
+    from voice2face.core.runtime import lip_seals as lip_seal
+    from voice2face.core.runtime.inference import RigCurves, speech_inputs
 
     t = time.process_time()
     feats, windows = speech_inputs(samples, model.stats)
@@ -170,8 +170,9 @@ class Keyer:
 # --- measuring -----------------------------------------------------------------------------------------
 
 def run_set(model, z, paths, keyer, baseline_paths, fp: str, recognizer: str = "phones") -> dict:
-    from voice2face.core import audio, batch, channels
-    from voice2face.core.inference import rig_curves
+    from voice2face.core.runtime import audio, batch
+    from voice2face.core.head import channels
+    from voice2face.core.runtime.inference import rig_curves
     fast = {s: 0.0 for s in STAGES}
     base = {s: 0.0 for s in STAGES}
     audio_s = base_audio_s = 0.0
@@ -212,7 +213,7 @@ HOUR_CHILD = r"""
 import json, resource, sys, time
 import numpy as np, soundfile as sf, torch
 torch.set_num_threads(int(sys.argv[3]))
-from voice2face.core import audio, features, inference
+from voice2face.core.runtime import audio, features, inference
 from voice2face.weights_io.bundle import cached_bundle
 if sys.argv[2] == "unchunked":
     inference.FRAME_CHUNK = 10 ** 9
@@ -237,7 +238,8 @@ import voice2face
 voice2face.register()
 t_reg = time.perf_counter()
 from voice2face.weights_io.bundle import cached_bundle
-from voice2face.core import audio, inference, channels
+from voice2face.core.runtime import audio, inference
+from voice2face.core.head import channels
 import numpy as np
 m = cached_bundle()
 t_model = time.perf_counter()
@@ -263,7 +265,7 @@ def child_env(threads: int) -> dict:
 
 def hour_check(long_path: Path, threads: int) -> dict:
     import soundfile as sf
-    from voice2face.core import audio
+    from voice2face.core.runtime import audio
     hour = AUDIO_DIR / "hour_16k.wav"
     if not hour.exists():
         x = audio.load_audio(long_path)
@@ -324,7 +326,7 @@ def print_table(results: dict) -> None:
 
 
 def main(argv=None) -> int:
-    from voice2face.core.lip_seal import RECOGNIZERS
+    from voice2face.core.runtime.lip_seals import RECOGNIZERS
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (CPU time counts all of them)")
     ap.add_argument("--baseline-lines", type=int, default=20, help="short lines the slow baseline runs on")
@@ -336,7 +338,7 @@ def main(argv=None) -> int:
     import torch
     torch.set_num_threads(args.threads)
     import bpy  # noqa: F401
-    from voice2face.core import batch
+    from voice2face.core.runtime import batch
     from voice2face.weights_io.bundle import BUNDLED, cached_bundle
 
     long_path, shorts = make_audio(args.short_lines)

@@ -14,9 +14,9 @@ from typing import Callable
 import bpy
 import numpy as np
 
-from ..core import channels
-from ..core.batch import Line, Problem, read_curves
-from ..core.retime import curves_at_times
+from ..core.head import channels
+from ..core.runtime.batch import Line, Problem, read_curves
+from ..core.runtime.retime import curves_at_times
 from . import keying, targets
 from .blender_head import build_template_head
 

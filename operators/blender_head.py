@@ -8,8 +8,8 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
-from ..core.channels import FACE_SHAPE_KEYS, JAW_BONE, TONGUE_CHANNELS
-from ..core.template_head import MATERIALS, TemplateHead, template_head
+from ..core.head.channels import FACE_SHAPE_KEYS, JAW_BONE, TONGUE_CHANNELS
+from ..core.head.template_head import MATERIALS, TemplateHead, template_head
 
 ROOT_BONE = "head"
 HEAD_NAME, TONGUE_NAME, RIG_NAME = "V2F_Head", "V2F_Tongue", "V2F_Rig"

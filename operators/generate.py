@@ -19,9 +19,11 @@ class VOICE2FACE_OT_generate_lipsync(bpy.types.Operator):
         return context.scene is not None and hasattr(context.scene, "voice2face")
 
     def execute(self, context):
-        from ..core.audio import AudioError  # torch-dependent modules load on first use, not at register
-        from ..core.english_words import RecognizerError
-        from ..core.transcript import TranscriptError
+        from ..core.runtime.audio import (
+            AudioError,  # torch-dependent modules load on first use, not at register
+        )
+        from ..core.runtime.transcript import TranscriptError
+        from ..core.runtime.whisper_words import RecognizerError
         from ..weights_io.bundle import BundleError
         from .lipsync import generate_for_strip
         try:

@@ -11,10 +11,10 @@ from dataclasses import dataclass
 import bpy
 import numpy as np
 
-from ..core import channels
-from ..core.inference import generate
-from ..core.latent import apply_intensity
-from ..core.retime import curves_at_times
+from ..core.head import channels
+from ..core.runtime.inference import generate
+from ..core.runtime.retime import curves_at_times
+from ..core.runtime.style import apply_intensity
 from ..weights_io.bundle import BUNDLED, cached_bundle
 from ..weights_io.presets import choose_style
 from . import keying, sound, targets

@@ -9,8 +9,15 @@ shifts the selection (a dynamic enum otherwise stores an index).
 from __future__ import annotations
 
 import bpy
-from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty,
-                       PointerProperty, StringProperty)
+from bpy.props import (
+    BoolProperty,
+    CollectionProperty,
+    EnumProperty,
+    FloatProperty,
+    IntProperty,
+    PointerProperty,
+    StringProperty,
+)
 
 _preset_items: list[tuple] = []  # kept alive: Blender does not own callback strings
 

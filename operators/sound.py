@@ -4,7 +4,7 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
-from ..core import audio
+from ..core.runtime import audio
 
 
 def strip_samples(strip) -> np.ndarray:

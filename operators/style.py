@@ -20,7 +20,7 @@ def _errors() -> tuple:
     """The exceptions that mean 'bad input, say why' (torch-dependent modules load on first use)."""
     global _ERRORS
     if not _ERRORS:
-        from ..core.audio import AudioError
+        from ..core.runtime.audio import AudioError
         from ..weights_io.bundle import BundleError
         _ERRORS = (LookupError, AudioError, BundleError, ValueError)
     return _ERRORS
@@ -39,9 +39,9 @@ def fit_correction(model, refs, z):
     """The rig correction after z, on the channels the references key; and a line on what it changed."""
     import numpy as np
 
-    from ..core import channels
-    from ..core.inference import generate
-    from ..core.latent import fit_rig_correction
+    from ..core.head import channels
+    from ..core.runtime.inference import generate
+    from ..core.runtime.style import fit_rig_correction
     gen = [generate(model, r.samples, z).face[r.first_frame:r.first_frame + r.n_frames] for r in refs]
     target = [r.values for r in refs]
     keyed = np.array([any(c not in r.filled for r in refs) for c in channels.FACE_CHANNELS])
@@ -126,7 +126,7 @@ class VOICE2FACE_OT_optimize_style(bpy.types.Operator):
 
     # the parts shared by execute and modal -------------------------------------------------
     def _prepare(self, context):
-        from ..core.latent import LatentOptimizer
+        from ..core.runtime.style import LatentOptimizer
         from . import style_refs
         settings = context.scene.voice2face
         model = _model(settings)

@@ -15,8 +15,9 @@ from dataclasses import dataclass
 import bpy
 import numpy as np
 
-from ..core import audio, channels
-from ..core.latent import Clip, RigCorrection, clip_from_rig
+from ..core.head import channels
+from ..core.runtime import audio
+from ..core.runtime.style import Clip, RigCorrection, clip_from_rig
 from ..weights_io.presets import Preset
 from . import sound, targets
 from .settings import unique_name
@@ -127,7 +128,7 @@ def reference_clip(context, ref, model, index: int = 0, neutral_z: np.ndarray | 
     values = np.zeros((len(scene_f), len(channels.FACE_CHANNELS)), np.float32)
     filled = [c for c in channels.FACE_CHANNELS if c not in curves]
     if filled:
-        from ..core.inference import generate
+        from ..core.runtime.inference import generate
         z = neutral_z if neutral_z is not None else model.presets.get("neutral")
         gen = generate(model, samples, z).face
         values[:] = gen[t0:t1 + 1]

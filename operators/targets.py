@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import bpy
 
-from ..core import channels
+from ..core.head import channels
 from .keying import ChannelTarget
 
 

@@ -159,7 +159,7 @@ def main(argv: list[str]) -> int:
         return 2
     torch.set_num_threads(args.threads)
     import_package()
-    from voice2face.core import batch
+    from voice2face.core.runtime import batch
     from voice2face.weights_io.bundle import BUNDLED, BundleError, cached_bundle
 
     try:

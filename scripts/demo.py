@@ -50,7 +50,7 @@ def main(argv: list[str]) -> int:
     import bpy
     import_addon()
     import preview
-    from voice2face.core import channels
+    from voice2face.core.head import channels
     from voice2face.operators import keying, targets
 
     bpy.ops.wm.read_factory_settings(use_empty=True)

@@ -33,9 +33,9 @@ def _import_package():
 
 
 _import_package()
-from voice2face.core import style_presets  # noqa: E402
-from voice2face.core.audio import load_audio  # noqa: E402
-from voice2face.core.performance import STYLE_PRESETS  # noqa: E402
+from voice2face.core.training import presets as style_presets  # noqa: E402
+from voice2face.core.runtime.audio import load_audio  # noqa: E402
+from voice2face.core.corpus.coarticulation import STYLE_PRESETS  # noqa: E402
 from voice2face.weights_io.bundle import load_bundle, model_fingerprint, save_bundle  # noqa: E402
 
 

@@ -40,7 +40,7 @@ def main(argv: list[str]) -> int:
     sys.path.insert(0, str(ROOT / "scripts"))
     from demo import import_addon
     import_addon()
-    from voice2face.core import channels
+    from voice2face.core.head import channels
     from voice2face.operators.style_refs import action_channelbags, face_fcurves
 
     refs, unseen = pick_audio(args.corpus, args.seconds)

@@ -26,11 +26,11 @@ def tiny_model():
     """A small, untrained model with the template head's real dimensions (for I/O tests, not quality)."""
     import numpy as np
     import torch
-
-    from voice2face.core import channels, features, rig, template_head
-    from voice2face.core.inference import Voice2FaceModel
-    from voice2face.core.models import CVAE, CVAEConfig, FaceMesh2Rig
-    from voice2face.core.tongue_mesh2rig import TongueMesh2Rig
+    from voice2face.core.head import channels, rig, template_head
+    from voice2face.core.runtime import features
+    from voice2face.core.runtime.inference import Voice2FaceModel
+    from voice2face.core.runtime.models import CVAE, CVAEConfig, FaceMesh2Rig
+    from voice2face.core.runtime.tongue_mesh2rig import TongueMesh2Rig
 
     torch.manual_seed(0)
     rng = np.random.default_rng(0)

@@ -12,7 +12,8 @@ import soundfile as sf
 bpy = pytest.importorskip("bpy")
 
 import voice2face  # noqa: E402
-from voice2face.core import channels, metrics  # noqa: E402
+from voice2face.core.head import channels
+from voice2face.core.training import metrics  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "samples" / "sample_line.wav"
@@ -115,9 +116,9 @@ def test_template_head_becomes_the_active_target(scene):
 
 @pytest.mark.parametrize("fps,fps_base", [(24, 1.0), (25, 1.0), (30, 1.0), (60, 1.0), (30000, 1001.0)])
 def test_keys_cover_the_trimmed_strip_at_the_scene_rate_and_match_the_model(scene, fps, fps_base):
-    from voice2face.core.audio import load_audio
-    from voice2face.core.inference import generate as model_generate
-    from voice2face.core.retime import curves_at_times
+    from voice2face.core.runtime.audio import load_audio
+    from voice2face.core.runtime.inference import generate as model_generate
+    from voice2face.core.runtime.retime import curves_at_times
     from voice2face.weights_io.bundle import cached_bundle
     scene.render.fps, scene.render.fps_base = fps, fps_base
     head = add_head()
@@ -141,9 +142,9 @@ def test_keys_cover_the_trimmed_strip_at_the_scene_rate_and_match_the_model(scen
 
 
 def test_english_lip_seals_key_what_the_english_recognizer_seals(scene):
-    from voice2face.core.audio import load_audio
-    from voice2face.core.inference import generate as model_generate
-    from voice2face.core.retime import curves_at_times
+    from voice2face.core.runtime.audio import load_audio
+    from voice2face.core.runtime.inference import generate as model_generate
+    from voice2face.core.runtime.retime import curves_at_times
     from voice2face.weights_io.bundle import cached_bundle
     scene.render.fps = 30
     head = add_head()
@@ -159,9 +160,9 @@ def test_english_lip_seals_key_what_the_english_recognizer_seals(scene):
 
 
 def test_a_strips_transcript_keys_what_its_aligned_seals_give(scene):
-    from voice2face.core.audio import load_audio
-    from voice2face.core.inference import generate as model_generate
-    from voice2face.core.retime import curves_at_times
+    from voice2face.core.runtime.audio import load_audio
+    from voice2face.core.runtime.inference import generate as model_generate
+    from voice2face.core.runtime.retime import curves_at_times
     from voice2face.weights_io.bundle import cached_bundle
     scene.render.fps = 30
     head = add_head()
@@ -276,7 +277,7 @@ def test_refused_inputs_say_why_and_change_nothing(scene, tmp_path, monkeypatch,
     elif case == "silent_audio":
         sf.write(wav, np.zeros(32000, np.float32), 16000)
     elif case == "english_seals_without_whisper":
-        from voice2face.core import english_words
+        from voice2face.core.runtime import whisper_words as english_words
         scene.voice2face.lip_seals = "ENGLISH_WORDS"
         monkeypatch.setitem(sys.modules, "faster_whisper", None)  # as if not installed
         english_words._model.cache_clear()

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from voice2face.core import audio, features
-from voice2face.core.audio import SAMPLE_RATE, AudioError
-from voice2face.core.features import CONTEXT, HOP, N_FEATURES, WINDOW_BINS
+from voice2face.core.runtime import audio, features
+from voice2face.core.runtime.audio import SAMPLE_RATE, AudioError
+from voice2face.core.runtime.features import CONTEXT, HOP, N_FEATURES, WINDOW_BINS
 
 
 def tone(freq=1000.0, seconds=1.0, rate=SAMPLE_RATE, amp=0.5, channels=1):

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from voice2face.core import audio, batch, features, inference
+from voice2face.core.runtime import audio, batch, features, inference
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "samples" / "sample_line.wav"

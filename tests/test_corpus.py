@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from voice2face.core import augment as ag, corpus, espeak, metrics, performance as pf, phonemes as ph
-from voice2face.core.channels import FACE_CHANNELS, TONGUE_CHANNELS
+from voice2face.core.corpus import augment as ag, build as corpus, espeak, coarticulation as pf, visemes as ph
+from voice2face.core.runtime import phones
+from voice2face.core.training import metrics
+from voice2face.core.head.channels import FACE_CHANNELS, TONGUE_CHANNELS
 
 JAW = FACE_CHANNELS.index("jawOpen")
 CLOSE = FACE_CHANNELS.index("mouthClose")
@@ -40,7 +42,7 @@ def test_bilabials_seal_the_lips(style):
     loud = np.random.default_rng(0).normal(-20, 6, N)  # wild loudness must not break a seal
     face, _ = pf.perform(SEGS, N, style, loud)
     for s, e, p in SEGS:
-        if p in ph.BILABIALS:
+        if p in phones.BILABIALS:
             assert _sealed(face, s, e), (p, s, style)
 
 
@@ -92,24 +94,24 @@ def test_frame_loudness_follows_level():
 
 def test_unknown_phone_is_neutral_not_fatal():
     face, _ = pf.perform([(0, 0.2, "pau"), (0.2, 0.4, "qx"), (0.4, 0.8, "pau")], 24)
-    assert ph.unknown_phones["qx"] >= 1 and face[9, JAW] > 0.1
+    assert phones.unknown_phones["qx"] >= 1 and face[9, JAW] > 0.1
 
 
 def test_phone_table_is_valid():
     for name, spec in ph.PHONES.items():
         assert set(spec.tongue) <= set(TONGUE_CHANNELS), name
         assert all(0 <= v <= 1 for v in [*spec.face.values(), *spec.tongue.values()]), name
-    for p in ph.BILABIALS:
+    for p in phones.BILABIALS:
         f = ph.PHONES[p].face
         assert f["mouthClose"] == 1 and 0.05 <= f["jawOpen"] <= 0.15 and 0.3 <= f["mouthPressLeft"] <= 0.5
-    assert ph.is_silence("pau") and ph.is_silence("h#") and not ph.is_silence("p")
+    assert phones.is_silence("pau") and phones.is_silence("h#") and not phones.is_silence("p")
 
 
 def test_degrade_silver_lags_and_undershoots():
     face, _ = pf.perform(SEGS, N)
     silver = pf.degrade_silver(face, np.random.default_rng(1))
     assert silver.shape == face.shape and silver.max() <= 1 and silver.min() >= 0
-    bilabial = [i for s, e, p in SEGS if p in ph.BILABIALS for i in _near(N, s, e)]
+    bilabial = [i for s, e, p in SEGS if p in phones.BILABIALS for i in _near(N, s, e)]
     assert metrics.lip_gap(silver[bilabial]).min() > metrics.lip_gap(face[bilabial]).min()  # closures undershoot
     assert np.argmax(silver[:, JAW]) > np.argmax(face[:, JAW])
 
@@ -148,7 +150,7 @@ def _check_corpus(root, index, engines=None):
             assert ag.SNR_DB[0] <= params["noise"]["snr_db"] <= ag.SNR_DB[1]
         if str(d["quality"]) == "gold":
             for s, e, p in zip(d["phones_start"], d["phones_end"], d["phones"]):
-                if p in ph.BILABIALS:
+                if p in phones.BILABIALS:
                     assert _sealed(d["face"], s, e), (u["id"], p, s)
     return utts
 
@@ -168,7 +170,7 @@ def test_tiny_festival_corpus_has_the_hts_voice(tmp_path):
     index = corpus.build(tmp_path, minutes=0.15, seed=0, engines=("festival",))
     _check_corpus(tmp_path, index, engines={"festival"})
     voices = {index["speakers"][u["speaker"]]["voice"] for u in index["utterances"]}
-    assert "cmu_us_slt_arctic_hts" in voices and not ph.unknown_phones.get("", 0)
+    assert "cmu_us_slt_arctic_hts" in voices and not phones.unknown_phones.get("", 0)
 
 
 # ------------------------------------------------------------------ augmentation
@@ -232,7 +234,7 @@ def test_espeak_phone_table():
     assert espeak.to_phones("T") == ("th",) and espeak.to_phones("D") == ("dh",) and espeak.to_phones("S") == ("sh",)
     assert espeak.to_phones("a", "en") == ("ae",) and espeak.to_phones("a", "de") == ("aa",)
     assert espeak.to_phones("E~", "fr") == ("eh",) and espeak.to_phones("i:") == ("iy",)
-    assert espeak.to_phones("qq%") == (ph.NEUTRAL_PHONE,)
+    assert espeak.to_phones("qq%") == (phones.NEUTRAL_PHONE,)
     for value in espeak.ESPEAK_PHONES.values():
         for p in (value if isinstance(value, tuple) else (value,)):
             assert p in ph.PHONES, p
@@ -315,18 +317,18 @@ def test_styled_speakers_change_style_every_line_neutral_ones_never():
 
 
 def test_foreign_festival_phones_map_to_the_phone_set(tmp_path):
-    ph.unknown_phones.clear()
+    phones.unknown_phones.clear()
     segs_file = tmp_path / "it.segs"
     segs_file.write_text("#\n0.10 100 #\n0.18 100 b\n0.30 100 a1\n0.42 100 ts\n0.50 100 O1\n0.60 100 ##\n",
                          encoding="latin-1")
     segs = corpus.read_segs(segs_file, "it")
     assert [p for _, _, p in segs] == ["pau", "b", "aa", "t", "s", "ao", "pau"]
     assert segs[3][1] == pytest.approx(0.36) and segs[4] == (pytest.approx(0.36), 0.42, "s")
-    assert not ph.unknown_phones
+    assert not phones.unknown_phones
 
 
 def test_real_speech_lines_are_silver_with_whole_speakers_held_out(tmp_path, monkeypatch):
-    from voice2face.core.real_clip import RealClip
+    from voice2face.core.corpus.real_clip import RealClip
 
     def fake_clips(cache, minutes, log=print):
         samples = (0.1 * _speechlike(seconds=1.6)).astype(np.float32)

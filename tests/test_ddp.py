@@ -17,7 +17,7 @@ import torch
 import torch.distributed as dist
 from test_models_training import (CVAETrainConfig, FaceMesh2Rig, Mesh2RigTrainConfig, small_cvae,
                                   synthetic_utterances, train_cvae, train_face_mesh2rig)
-from voice2face.core.training import distributed
+from voice2face.core.training.train import distributed
 
 out = sys.argv[1]
 dist.init_process_group("gloo")
@@ -63,12 +63,12 @@ def test_two_ranks_train_in_lockstep(tmp_path):
 def test_the_training_command_runs_under_torchrun(tmp_path):
     """The one training command on two ranks at toy size: one bundle with every preset, written by
     rank 0 after the other rank has stopped with the data-parallel stages."""
-    from voice2face.core.performance import STYLE_PRESETS
+    from voice2face.core.corpus.coarticulation import STYLE_PRESETS
     from voice2face.weights_io.bundle import load_bundle
     work = tmp_path / "train"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-                           "-m", "voice2face.core.train_cli", "--work", str(work), "--minutes", "3", "--real", "",
+                           "-m", "voice2face.core.training.cli", "--work", str(work), "--minutes", "3", "--real", "",
                            "--face-steps", "3", "--tongue-steps", "3", "--m2r-steps", "3", "--preset-steps", "2"],
                           env=env, timeout=600, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]

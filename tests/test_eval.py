@@ -8,8 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from voice2face.core import channels, corpus, metrics, queen
-from voice2face.core.phonemes import BILABIALS
+from voice2face.core.head import channels
+from voice2face.core.corpus import build as corpus, acted_english as queen
+from voice2face.core.training import metrics
+from voice2face.core.runtime.phones import BILABIALS
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 eval_sets = importlib.import_module("eval_sets")

@@ -6,9 +6,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from voice2face.core import english_words, lip_seal, metrics
-from voice2face.core.channels import FACE_CHANNELS
-from voice2face.core.transcript import align_transcript
+from voice2face.core.runtime import whisper_words as english_words, lip_seals as lip_seal
+from voice2face.core.training import metrics
+from voice2face.core.head.channels import FACE_CHANNELS
+from voice2face.core.runtime.transcript import align_transcript
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 eval_sets = importlib.import_module("eval_sets")
@@ -83,8 +84,8 @@ def test_long_audio_is_recognized_in_pieces_on_one_timeline(monkeypatch):
 
 @needs_goforward
 def test_generation_seals_the_recognized_frames_even_after_a_style_correction(tiny_model):
-    from voice2face.core.inference import generate
-    from voice2face.core.latent import RigCorrection
+    from voice2face.core.runtime.inference import generate
+    from voice2face.core.runtime.style import RigCorrection
     from voice2face.weights_io.presets import StyleChoice
 
     samples = eval_sets.read_clip(eval_sets.PS_DATA / "something.raw")  # "do something": an M the recognizer hears
@@ -161,7 +162,7 @@ def test_an_unknown_recognizer_is_refused():
 
 @needs_goforward
 def test_generation_seals_with_the_chosen_recognizer(tiny_model):
-    from voice2face.core.inference import generate
+    from voice2face.core.runtime.inference import generate
 
     samples = eval_sets.read_clip(eval_sets.PS_DATA / "goforward.raw")
     curves = generate(tiny_model, samples, recognizer="english_words")
@@ -196,7 +197,7 @@ def test_a_transcript_seals_its_bilabials_and_opens_its_other_speech():
 
 @needs_goforward
 def test_generation_seals_on_the_transcript(tiny_model):
-    from voice2face.core.inference import generate
+    from voice2face.core.runtime.inference import generate
 
     samples = eval_sets.read_clip(eval_sets.PS_DATA / "goforward.raw")
     curves = generate(tiny_model, samples, transcript="go forward ten meters")

@@ -5,8 +5,8 @@ from pathlib import Path
 
 import numpy as np
 
-from voice2face.core import channels, rig
-from voice2face.core.models import FaceMesh2Rig
+from voice2face.core.head import channels, rig
+from voice2face.core.runtime.models import FaceMesh2Rig
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 bench = importlib.import_module("mesh2rig_sigma")

@@ -12,14 +12,14 @@ import pytest
 import torch
 from scipy.ndimage import gaussian_filter1d
 
-from voice2face.core import features
-from voice2face.core.channels import FACE_CHANNELS
-from voice2face.core.dataset import Utterance
-from voice2face.core.inference import decode_offsets, generate
-from voice2face.core.models import CVAE, CVAEConfig, FaceMesh2Rig
-from voice2face.core.tongue_mesh2rig import TongueMesh2Rig
+from voice2face.core.runtime import features
+from voice2face.core.head.channels import FACE_CHANNELS
+from voice2face.core.training.dataset import Utterance
+from voice2face.core.runtime.inference import decode_offsets, generate
+from voice2face.core.runtime.models import CVAE, CVAEConfig, FaceMesh2Rig
+from voice2face.core.runtime.tongue_mesh2rig import TongueMesh2Rig
 from voice2face.weights_io.bundle import MANIFEST, TENSORS, BundleError, load_bundle, save_bundle
-from voice2face.core.training import (CVAETrainConfig, Mesh2RigTrainConfig, train_cvae,
+from voice2face.core.training.train import (CVAETrainConfig, Mesh2RigTrainConfig, train_cvae,
                                       train_face_mesh2rig)
 
 D = 12
@@ -170,7 +170,7 @@ def test_bundle_loading_refuses_damaged_files(tmp_path, bad, tiny_model):
 
 
 def test_bundle_round_trip_gives_identical_curves(tmp_path, tiny_model):
-    from voice2face.core.inference import generate
+    from voice2face.core.runtime.inference import generate
     t = np.arange(16000) / 16000
     speech = (0.3 * np.sin(2 * np.pi * 180 * t) * (np.sin(2 * np.pi * 2 * t) > 0)).astype(np.float32)
     loaded = load_bundle(save_bundle(tiny_model, tmp_path / "b"))
@@ -184,9 +184,10 @@ def test_bundle_round_trip_gives_identical_curves(tmp_path, tiny_model):
 def test_one_command_makes_a_bundle_with_every_preset(tmp_path, monkeypatch):
     """./dev train end to end at toy size: corpus (TTS + a real-speech source), all four networks,
     neutral and the bundled style presets, a bundle that loads and generates."""
-    from voice2face.core import corpus, train_cli
-    from voice2face.core.performance import STYLE_PRESETS
-    from voice2face.core.real_clip import RealClip
+    from voice2face.core.corpus import build as corpus
+    from voice2face.core.training import cli as train_cli
+    from voice2face.core.corpus.coarticulation import STYLE_PRESETS
+    from voice2face.core.corpus.real_clip import RealClip
     from voice2face.weights_io.bundle import load_bundle
 
     def fake_clips(cache, minutes, log=print):
@@ -210,7 +211,7 @@ def test_one_command_makes_a_bundle_with_every_preset(tmp_path, monkeypatch):
 def test_gold_share_sets_the_tiers_share_of_each_batch():
     from dataclasses import replace
 
-    from voice2face.core.training import sample_batch
+    from voice2face.core.training.train import sample_batch
     utts = synthetic_utterances(6)
     utts = [replace(u, quality=int(i >= 1)) for i, u in enumerate(utts)]  # one gold line, five silver
     rng = np.random.default_rng(0)
@@ -225,7 +226,7 @@ def test_gold_share_sets_the_tiers_share_of_each_batch():
 def test_lip_gap_loss_prefers_the_likelier_of_shut_and_open_to_a_slit_between():
     """Where the same audio is shut 7 times in 10 and open 3, the loss is least at shut (a squared
     error would put it at a 0.3 slit, which reads as open lips at /p b m/)."""
-    from voice2face.core.training import LipGapLoss
+    from voice2face.core.training.train import LipGapLoss
     loss = LipGapLoss(np.array([0]), np.array([1]))  # vertex 0 the upper lip, vertex 1 the lower
 
     def mesh(gap: float) -> torch.Tensor:

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from voice2face.core import queen
+from voice2face.core.corpus import acted_english as queen
 
 pytestmark = pytest.mark.skipif(not queen.QUEEN_1C.is_file(),
                                 reason=f"{queen.QUEEN_1C} missing (apt-get install flight-of-the-amazon-queen)")

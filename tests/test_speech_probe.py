@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from voice2face.core import features
-from voice2face.core.models import CVAEConfig
+from voice2face.core.runtime import features
+from voice2face.core.runtime.models import CVAEConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 probe = importlib.import_module("speech_probe")

@@ -7,9 +7,10 @@ import pytest
 import soundfile as sf
 import torch
 
-from voice2face.core import channels, latent
-from voice2face.core.audio import load_audio
-from voice2face.core.inference import decode_offsets, generate, speech_inputs
+from voice2face.core.head import channels
+from voice2face.core.runtime import style as latent
+from voice2face.core.runtime.audio import load_audio
+from voice2face.core.runtime.inference import decode_offsets, generate, speech_inputs
 from voice2face.weights_io import presets as wpresets
 
 try:

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from voice2face.core import transcript
+from voice2face.core.runtime import transcript
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 eval_sets = importlib.import_module("eval_sets")
@@ -51,7 +51,7 @@ FAST_LINE = Path(__file__).parent / "data" / "fast_line.wav"  # a fast espeak-ng
 
 
 def test_a_fast_line_the_default_beams_lose_is_still_aligned(monkeypatch):
-    from voice2face.core import audio, pocketsphinx_align
+    from voice2face.core.runtime import audio, aligner as pocketsphinx_align
 
     samples = audio.load_audio(FAST_LINE)
     text = "A tiny doctor moved every quiet beach."

@@ -14,11 +14,12 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from ..core import channels, features
-from ..core.inference import Voice2FaceModel
-from ..core.models import CVAE, CVAEConfig, FaceMesh2Rig
-from ..core.template_head import active_vertices, fingerprint, template_head
-from ..core.tongue_mesh2rig import TongueMesh2Rig
+from ..core.head import channels
+from ..core.head.template_head import active_vertices, fingerprint, template_head
+from ..core.runtime import features
+from ..core.runtime.inference import Voice2FaceModel
+from ..core.runtime.models import CVAE, CVAEConfig, FaceMesh2Rig
+from ..core.runtime.tongue_mesh2rig import TongueMesh2Rig
 
 FORMAT = "voice2face-bundle"
 FORMAT_VERSION = 1
@@ -127,7 +128,7 @@ def load_bundle(folder: str | Path = BUNDLED) -> Voice2FaceModel:
 
 def _read_corrections(path: Path, manifest: dict, presets: dict) -> dict:
     """Optional per-preset rig corrections (core.latent.RigCorrection) of bundled presets."""
-    from ..core.latent import RigCorrection
+    from ..core.runtime.style import RigCorrection
     out = {}
     n = len(channels.FACE_CHANNELS)
     for k, v in (manifest.get("preset_corrections") or {}).items():

@@ -20,10 +20,15 @@ from typing import Mapping
 
 import numpy as np
 
-from ..core.channels import FACE_CHANNELS
-from ..core.inference import RigCurves
-from ..core.latent import MAX_INTENSITY, RigCorrection, blend_corrections, style_latent
-from ..core.lip_seal import seal_lips
+from ..core.head.channels import FACE_CHANNELS
+from ..core.runtime.inference import RigCurves
+from ..core.runtime.lip_seals import seal_lips
+from ..core.runtime.style import (
+    MAX_INTENSITY,
+    RigCorrection,
+    blend_corrections,
+    style_latent,
+)
 from .bundle import BUNDLED, cached_bundle, model_fingerprint
 
 FORMAT = "voice2face-preset"

@@ -16,7 +16,7 @@ import threading
 
 import numpy as np
 
-from .pocketsphinx_align import cmu_dictionary
+from .aligner import cmu_dictionary
 from .transcript import spoken_words
 
 BEAM = 5

@@ -46,4 +46,8 @@ TONGUE_CHANNELS: tuple[str, ...] = (
     "tongueWide",
 )
 
+JAW = FACE_CHANNELS.index(JAW_CHANNEL)  # column indices the seals and the corpus address
+CLOSE = FACE_CHANNELS.index("mouthClose")
+PRESS = [FACE_CHANNELS.index("mouthPressLeft"), FACE_CHANNELS.index("mouthPressRight")]
+
 FPS = 30.0  # the model's frame rate; output is retimed to the scene's

@@ -7,9 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import audio, features, rig
-from .models import GOLD
-from .phonemes import BILABIALS
+from ..head import rig
+from ..runtime import audio, features
+from ..runtime.models import GOLD
+from ..runtime.phones import BILABIALS
 
 QUALITY = {"gold": 0, "silver": 1}
 assert QUALITY["gold"] == GOLD

@@ -1,7 +1,7 @@
 """Real Dutch speech for the corpus's silver tier: the Dutch dub of Fish Fillets NG (Debian's
 fillets-ng-data-nl), phone-labelled by aligning espeak-ng's reading of the subtitle (DTW).
 
-    python -m voice2face.core.fillets --cache DIR --minutes M [--check N]
+    python -m voice2face.core.corpus.acted_dutch --cache DIR --minutes M [--check N]
 
 What the package holds (checked against the installed files and the game's level_dialog.lua):
 
@@ -50,10 +50,11 @@ from pathlib import Path
 import numpy as np
 import soundfile as sf
 
-from . import audio, corpus
+from ..runtime import audio
+from ..runtime.files import write_atomic
 from . import augment as aug
-from .files import write_atomic
-from .performance import Style
+from . import build as corpus
+from .coarticulation import Style
 from .real_clip import RealClip, Segment, take_turns
 
 ROOT = Path("/usr/share/games/fillets-ng")

@@ -1,7 +1,7 @@
 """Real English speech for the corpus's silver tier: the voice acting of Flight of the Amazon Queen
 (Debian's flight-of-the-amazon-queen: ScummVM's data file queen.1c), phone-labelled by pocketsphinx.
 
-    python -m voice2face.core.queen --cache DIR --minutes M
+    python -m voice2face.core.corpus.acted_english --cache DIR --minutes M
 
 What queen.1c holds (checked against the file and ScummVM's engines/queen):
 
@@ -52,9 +52,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import audio
-from .files import write_atomic
-from .pocketsphinx_align import ALIGN_SILPROB, align_pocketsphinx, cmu_dictionary
+from ..runtime import audio
+from ..runtime.aligner import ALIGN_SILPROB, align_pocketsphinx, cmu_dictionary
+from ..runtime.files import write_atomic
 from .real_clip import RealClip, take_turns
 
 QUEEN_1C = Path("/usr/share/scummvm/flight-of-the-amazon-queen/queen.1c")

@@ -20,6 +20,14 @@ SKIN, LIP, MOUTH, TEETH, EYE, IRIS = range(len(MATERIALS))
 CLOSE_SEAL_JAW = 0.5  # mouthClose = 1 seals the lips exactly at this jawOpen (mouthClose = jawOpen / 0.5 below it)
 PRESS_SEAL = 0.8      # mouthPress (both sides) that seals the lips from rest (_REST_GAP apart) without mouthClose
 
+
+def seal_to_mouth_close(seal: np.ndarray, jaw_open: np.ndarray) -> np.ndarray:
+    """Phone targets give mouthClose as a seal fraction (1 = lips meet); the rig's mouthClose,
+    as in ARKit, is relative to the jaw: it cancels the opening of jawOpen = CLOSE_SEAL_JAW at 1.
+    So the lips meet, whatever the jaw does, at mouthClose = seal * jawOpen / CLOSE_SEAL_JAW."""
+    return np.clip(seal, 0, 1) * np.clip(jaw_open, 0, None) / CLOSE_SEAL_JAW
+
+
 _CENTRE = np.array([0.0, 0.005, 0.0])  # ray origin for the skin surface
 _MOUTH_Z = -0.045
 _MOUTH_HALF_WIDTH = 0.025

@@ -10,9 +10,8 @@ import re
 
 import numpy as np
 
-from . import phonemes as ph
 from .audio import SAMPLE_RATE as SR
-from .real_clip import Segment
+from .phones import Segment, normalize
 
 ALIGN_SILPROB = 1.0  # pocketsphinx's optional-silence prior between words (its default 0.005 misses
                      # most commas' pauses: 3 of 9 on flite clips, against 9 of 9 and none spurious at 1.0)
@@ -80,7 +79,7 @@ def align_pocketsphinx(samples: np.ndarray, text: str, silprob: float = ALIGN_SI
         name = re.sub(r"\(\d+\)$", "", w.name)
         words.append((w.start * frame_s, (w.start + w.duration) * frame_s, name))
         for p in w:
-            phones.append((p.start * frame_s, (p.start + p.duration) * frame_s, ph.normalize(p.name)))
+            phones.append((p.start * frame_s, (p.start + p.duration) * frame_s, normalize(p.name)))
     dur = len(samples) / SR
     filled: list[Segment] = []
     t = 0.0

@@ -17,9 +17,9 @@ import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 
+from ..runtime.models import CVAE, GOLD, FaceMesh2Rig
+from ..runtime.progress import Progress
 from .dataset import Utterance
-from .models import CVAE, GOLD, FaceMesh2Rig
-from .progress import Progress
 
 Log = Callable[[str], None]
 NORMAL_STRIDE = 4  # frames of a batch apart whose vertex normals the normal loss compares

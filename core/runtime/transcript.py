@@ -11,9 +11,9 @@ import re
 
 import numpy as np
 
+from .aligner import align_pocketsphinx, cmu_dictionary
 from .audio import SAMPLE_RATE
-from .pocketsphinx_align import align_pocketsphinx, cmu_dictionary
-from .real_clip import Segment
+from .phones import Segment
 
 MAX_SECONDS = 300.0  # aligned in one piece, for a line, not a whole recording (287 s of speech took 31 CPU s
                      # and peaked at 2.2 GB)

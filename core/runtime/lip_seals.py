@@ -5,7 +5,7 @@ phone n-gram, trained on far more speech than our corpus) finds /p b m/ frames b
 bundled cVAE's lips (closure F1 0.771 against 0.699 on held-out TTS, 0.650 against 0.595 on real
 English), and sealing the cVAE's curves on the frames it marks beats the cVAE on every set (README
 "Measured"). A seal puts the lips where they meet for the frame's own jaw: mouthClose cancels the jaw's
-opening (`performance.seal_to_mouth_close`), mouthPress closes what is left of the lips' rest gap (as
+opening (`template_head.seal_to_mouth_close`), mouthPress closes what is left of the lips' rest gap (as
 the ground truth's /p b m/ press), a jaw opened wider than mouthClose can cancel comes up to that, and
 the channels that part the lips (lower lip down, upper lip up, funnel) are taken out. Smile, stretch
 and the rest stay the cVAE's. The frame either side gets half a seal so the lips do not snap shut.
@@ -33,14 +33,13 @@ import threading
 
 import numpy as np
 
+from ..head.channels import CLOSE, FACE_CHANNELS, FPS, JAW, PRESS
+from ..head.template_head import CLOSE_SEAL_JAW, PRESS_SEAL, seal_to_mouth_close
+from .aligner import align_pocketsphinx, decode_utterance, pcm16
 from .audio import SAMPLE_RATE
-from .channels import FACE_CHANNELS, FPS
-from .english_words import heard_words
-from .performance import CLOSE, JAW, PRESS, seal_to_mouth_close
-from .phonemes import is_silence
-from .pocketsphinx_align import align_pocketsphinx, decode_utterance, pcm16
-from .template_head import CLOSE_SEAL_JAW, PRESS_SEAL
+from .phones import is_silence
 from .transcript import align_transcript
+from .whisper_words import heard_words
 
 LANGUAGE_WEIGHT = 2.0  # against pocketsphinx's default 6.5: closure F1 0.774 / 0.663 vs 0.627 / 0.500
                        # (held-out TTS / real English, measured with noise removal still on)

@@ -489,11 +489,11 @@ def generate_line(line: Line, model, style, preset: str, model_fp: str, out: Pat
 
     Any error is caught and returned: a bad file never stops the batch.
     """
-    from . import channels
+    from ..head import channels
     from .audio import SAMPLE_RATE, AudioError, load_audio
-    from .english_words import RecognizerError
     from .inference import rig_curves
     from .transcript import TranscriptError
+    from .whisper_words import RecognizerError
 
     where = line.source or str(line.audio)
     try:

@@ -5,9 +5,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import channels, rig
-from .phonemes import BILABIALS, is_silence
-from .template_head import active_vertices, template_head
+from ..head import channels, rig
+from ..head.template_head import active_vertices, template_head
+from ..runtime.phones import BILABIALS, is_silence
 
 CLOSED_GAP_M = 0.001  # lips closer than 1 mm count as closed
 REST_TOLERANCE = 0.05  # every rig value within this of 0 counts as the rest pose

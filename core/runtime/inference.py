@@ -9,12 +9,13 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from . import features, lip_seal
+from . import features
+from . import lip_seals as lip_seal
 from .models import CVAE, GOLD, FaceMesh2Rig
 from .tongue_mesh2rig import TongueMesh2Rig
 
 if TYPE_CHECKING:
-    from .latent import RigCorrection
+    from .style import RigCorrection
 
 FRAME_CHUNK = 2048  # frames decoded at once: bounds memory on hour-long audio, same result
 

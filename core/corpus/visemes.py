@@ -2,28 +2,20 @@
 
 Phones use festival/flite ARPAbet-like lower-case names. Each phone carries a face target, a tongue
 target (both dicts of rig channel values in [0, 1]) and Cohen–Massaro dominance parameters that
-the coarticulation model in `performance.py` blends. Silence is the rest pose: all zeros.
+the coarticulation model in `coarticulation.py` blends. Silence is the rest pose: all zeros.
 """
 from __future__ import annotations
 
-import logging
-from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from .channels import FACE_CHANNELS, TONGUE_CHANNELS
-
-log = logging.getLogger(__name__)
-
-SILENCE = frozenset({"pau", "h#", "sil", "#", "sp", "spn", ""})
-BILABIALS = frozenset({"p", "b", "m"})
-LABIODENTALS = frozenset({"f", "v"})
-NEUTRAL_PHONE = "ax"  # stands in for phones the table does not know
+from ..head.channels import FACE_CHANNELS, TONGUE_CHANNELS
+from ..runtime.phones import PHONE_NAMES, normalize
 
 # channels a lip-constrained phone forces in its hold window, so closure is reached whatever the
 # neighbours and the style say. Not the jaw for /p b m/: the seal is made relative to the jaw
-# (performance.seal_to_mouth_close), so the jaw may move smoothly through the closure.
+# (head.template_head.seal_to_mouth_close), so the jaw may move smoothly through the closure.
 BILABIAL_KEYS = (
     "mouthClose", "mouthPressLeft", "mouthPressRight", "mouthFunnel",
     "mouthLowerDownLeft", "mouthLowerDownRight", "mouthUpperUpLeft", "mouthUpperUpRight",
@@ -32,8 +24,6 @@ BILABIAL_KEYS = (
 LABIODENTAL_KEYS = ("jawOpen", "mouthClose", "mouthRollLower", "mouthUpperUpLeft", "mouthUpperUpRight")
 
 _SIDED = ("mouthSmile", "mouthStretch", "mouthPress", "mouthLowerDown", "mouthUpperUp", "mouthFrown")
-
-unknown_phones: Counter[str] = Counter()
 
 
 @dataclass(frozen=True)
@@ -138,31 +128,6 @@ PHONES: dict[str, PhoneSpec] = {
     "hh": PhoneSpec(_face(jawOpen=0.3), {}, dom_jaw=0.1, dom_lips=0.1, dom_tongue=0.1, rate=15.0),
 }
 SILENCE_SPEC = PhoneSpec({}, {}, dom_jaw=0.8, dom_lips=0.8, dom_tongue=0.8, rate=20.0)
-# common aliases from other phone sets (TIMIT/CMU/festival variants)
-ALIASES = {"ah0": "ax", "axr": "er", "ix": "ih", "ux": "uw", "el": "l", "em": "m", "en": "n", "nx": "n",
-           "dx": "d", "q": "t", "hv": "hh", "ax-h": "ax"}
-
-
-def is_silence(phone: str) -> bool:
-    """Pauses and utterance-boundary markers: the face rests during these."""
-    return phone.lower() in SILENCE
-
-
-def normalize(phone: str) -> str:
-    """Lower-case, strip stress digits, resolve aliases; unknown phones become NEUTRAL_PHONE (counted)."""
-    p = phone.strip().lower()
-    if p in SILENCE:
-        return "pau"
-    p = ALIASES.get(p, p.rstrip("012"))
-    p = ALIASES.get(p, p)
-    if p not in PHONES:
-        if not unknown_phones[p]:
-            log.warning("unknown phone %r mapped to %r", phone, NEUTRAL_PHONE)
-        unknown_phones[p] += 1
-        return NEUTRAL_PHONE
-    return p
-
-
 def spec(phone: str) -> PhoneSpec:
     """The PhoneSpec of any phone name (silence and unknowns included)."""
     p = normalize(phone)
@@ -177,3 +142,6 @@ def face_vector(targets: dict[str, float]) -> np.ndarray:
 def tongue_vector(targets: dict[str, float]) -> np.ndarray:
     """A channel dict as a (len(TONGUE_CHANNELS),) vector; missing channels are 0 (rest)."""
     return np.array([targets.get(c, 0.0) for c in TONGUE_CHANNELS], dtype=np.float64)
+
+
+assert set(PHONES) == PHONE_NAMES, set(PHONES) ^ PHONE_NAMES

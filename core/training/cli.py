@@ -9,7 +9,7 @@ checkpoint in --work. Killing the command and running it again continues the run
 Several CPU processes on one machine train the cVAEs and the face Mesh2Rig data-parallel (gloo);
 every rank keeps the per-step batch, so the global batch is N times bigger:
 
-    .venv/bin/torchrun --standalone --nproc_per_node N -m voice2face.core.train_cli --work data/train
+    .venv/bin/torchrun --standalone --nproc_per_node N -m voice2face.core.training.cli --work data/train
 
 Rank 0 builds the corpus, logs, checkpoints and, once the data-parallel stages are done, fits the
 tongue Mesh2Rig, makes the presets and writes the bundle; the other ranks stop there (on a 24 GB
@@ -29,17 +29,27 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from . import corpus as corpus_builder
-from . import metrics, style_presets, template_head
-from .channels import FPS
+from ..corpus import build as corpus_builder
+from ..corpus.coarticulation import STYLE_PRESETS
+from ..head import template_head
+from ..head.channels import FPS
+from ..runtime.inference import Voice2FaceModel
+from ..runtime.models import CVAE, CVAEConfig, FaceMesh2Rig
+from ..runtime.style import Clip, optimize_latent, slice_clip
+from ..runtime.tongue_mesh2rig import TongueMesh2Rig
+from . import metrics
+from . import presets as style_presets
 from .dataset import Corpus, Utterance, load_corpus
-from .inference import Voice2FaceModel
-from .latent import Clip, optimize_latent, slice_clip
-from .models import CVAE, CVAEConfig, FaceMesh2Rig
-from .performance import STYLE_PRESETS
-from .tongue_mesh2rig import TongueMesh2Rig
-from .training import (CVAETrainConfig, LipGapLoss, Mesh2RigTrainConfig, NormalLoss, distributed, fan_triangles,
-                       train_cvae, train_face_mesh2rig)
+from .train import (
+    CVAETrainConfig,
+    LipGapLoss,
+    Mesh2RigTrainConfig,
+    NormalLoss,
+    distributed,
+    fan_triangles,
+    train_cvae,
+    train_face_mesh2rig,
+)
 
 PRESET_CLIP_FRAMES = 20  # paper 3.1.2: short validation clips of ca. 20 frames
 DEFAULT_REAL = {"queen": 80.0, "fillets": 45.0}  # minutes of real speech (silver) per source
@@ -136,7 +146,7 @@ def assemble(data: Corpus, face: CVAE, tongue: CVAE, m2r: FaceMesh2Rig, summary:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from ..weights_io.bundle import save_bundle
+    from ...weights_io.bundle import save_bundle
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path("data/train"), help="corpus and checkpoints go here")
     ap.add_argument("--minutes", type=float, default=95.0, help="minutes of TTS speech in the corpus")

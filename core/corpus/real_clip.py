@@ -6,7 +6,8 @@ from typing import Sequence, TypeVar
 
 import numpy as np
 
-Segment = tuple[float, float, str]
+from ..runtime.phones import Segment
+
 T = TypeVar("T")
 
 

@@ -15,16 +15,12 @@ from typing import Sequence
 
 import numpy as np
 
-from . import phonemes as ph
-from .channels import FACE_CHANNELS, FPS, JAW_CHANNEL, TONGUE_CHANNELS
-from .template_head import CLOSE_SEAL_JAW
-
-Segment = tuple[float, float, str]
+from ..head.channels import CLOSE, FACE_CHANNELS, FPS, JAW, PRESS, TONGUE_CHANNELS
+from ..head.template_head import seal_to_mouth_close
+from ..runtime.phones import BILABIALS, Segment, is_silence, normalize
+from . import visemes as ph
 
 _CI = {c: i for i, c in enumerate(FACE_CHANNELS)}
-JAW = _CI[JAW_CHANNEL]
-CLOSE = _CI["mouthClose"]
-PRESS = [_CI["mouthPressLeft"], _CI["mouthPressRight"]]
 PROTRUSION = [_CI["mouthFunnel"], _CI["mouthPucker"]]
 SMILE = [_CI["mouthSmileLeft"], _CI["mouthSmileRight"]]
 LEFT = [i for i, c in enumerate(FACE_CHANNELS) if c.endswith("Left")]
@@ -82,7 +78,7 @@ STYLE_PRESETS = {
 def styled_face_target(phone: str, style: Style) -> np.ndarray:
     """The phone's face target as this speaker would form it (silence stays at rest)."""
     t = ph.face_vector(ph.spec(phone).face)
-    if ph.is_silence(ph.normalize(phone)):
+    if is_silence(normalize(phone)):
         return t
     close = t[CLOSE]
     t *= style.articulation
@@ -128,7 +124,7 @@ def _dominance_shape(t: np.ndarray, segs: Sequence[Segment], lead: float) -> np.
     """(n_frames, n_segs) temporal dominance: 1 over each phone's core, decaying to 0 at CUTOFF_S."""
     start = np.array([s for s, _, _ in segs])
     end = np.array([e for _, e, _ in segs])
-    silent = np.array([ph.is_silence(ph.normalize(p)) for _, _, p in segs])
+    silent = np.array([is_silence(normalize(p)) for _, _, p in segs])
     rate = np.array([ph.spec(p).rate for _, _, p in segs])
     centre = (start + end) / 2 - lead
     half_core = (end - start) / 2 * np.where(silent, 1.0, CORE_SPEECH)
@@ -172,7 +168,7 @@ def perform(
     t = frame_times(n_frames)
     face = np.zeros((n_frames, len(FACE_CHANNELS)))
     tongue = np.zeros((n_frames, len(TONGUE_CHANNELS)))
-    segs = [(float(s), float(e), ph.normalize(p)) for s, e, p in segments if e > s]
+    segs = [(float(s), float(e), normalize(p)) for s, e, p in segments if e > s]
     if not segs or n_frames == 0:
         return face.astype(np.float32), tongue.astype(np.float32)
     specs = [ph.spec(p) for _, _, p in segs]
@@ -197,7 +193,7 @@ def perform(
     # the seal comes from the lip constraints alone: blended by dominance it would leak into neighbours
     face[:, CLOSE] = 0.0
     # bilabials last: a seal wins over a neighbouring /f v/ (as in "up from")
-    constrained = sorted(((p in ph.BILABIALS, s, e, sp, target)
+    constrained = sorted(((p in BILABIALS, s, e, sp, target)
                           for (s, e, p), sp, target in zip(segs, specs, face_t) if sp.keys), key=lambda c: c[0])
     for _, s, e, sp, target in constrained:
         w = _hold_window(t, s, e, 0.0)[:, None]  # acoustically, the closure is the segment: no lead
@@ -205,13 +201,6 @@ def perform(
         face[:, k] = (1 - w) * face[:, k] + w * target[k]
     face[:, CLOSE] = seal_to_mouth_close(face[:, CLOSE], face[:, JAW])
     return np.clip(face, 0, 1).astype(np.float32), np.clip(tongue, 0, 1).astype(np.float32)
-
-
-def seal_to_mouth_close(seal: np.ndarray, jaw_open: np.ndarray) -> np.ndarray:
-    """Phone targets give mouthClose as a seal fraction (1 = lips meet); the rig's mouthClose,
-    as in ARKit, is relative to the jaw: it cancels the opening of jawOpen = CLOSE_SEAL_JAW at 1.
-    So the lips meet, whatever the jaw does, at mouthClose = seal * jawOpen / CLOSE_SEAL_JAW."""
-    return np.clip(seal, 0, 1) * np.clip(jaw_open, 0, None) / CLOSE_SEAL_JAW
 
 
 def degrade_silver(face: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -7,7 +7,7 @@ the next one.
 
 The library keeps global state, so each corpus batch runs in its own process:
 
-    python -m voice2face.core.espeak JOBS.json OUTDIR
+    python -m voice2face.core.corpus.espeak JOBS.json OUTDIR
 
 reads [{"uid", "text", "voice", "rate", "pitch", "range"}], writes OUTDIR/<uid>.wav (22.05 kHz) and
 OUTDIR/<uid>.json ({"sr", "n_samples", "events": [[sample, mnemonic], ...]}).
@@ -15,7 +15,7 @@ OUTDIR/<uid>.json ({"sr", "n_samples", "events": [[sample, mnemonic], ...]}).
 Mapping to the project's phones (`to_phones`): an explicit table for espeak's common mnemonics
 (English, German, Spanish, French, Dutch, Italian, Portuguese), then the mnemonic without its
 modifiers (`:` length, `;` palatalized, `~` nasal, `#` `-` `^` `/` variants), then its first
-character; anything else becomes the neutral vowel (counted in `phonemes.unknown_phones`).
+character; anything else becomes the neutral vowel (counted in `unknown_phones`).
 Affricates expand to two phones (pf -> p f, ts -> t s). Pauses ("_", "_:", "_!", ...) are "pau".
 
 espeak-ng marks a stop at its burst: the silent closure before the burst is reported as the end of
@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import phonemes as ph
+from ..runtime.phones import normalize
 
 AUDIO_OUTPUT_SYNCHRONOUS = 2
 INITIALIZE_PHONEME_EVENTS = 0x0001
@@ -150,7 +150,7 @@ def to_phones(mnemonic: str, lang: str = "en") -> tuple[str, ...]:
         if key in table:
             hit = table[key]
             return hit if isinstance(hit, tuple) else (hit,)
-    return (ph.normalize(m),)  # counted as unknown -> neutral vowel
+    return (normalize(m),)  # counted as unknown -> neutral vowel
 
 
 def segments_from_events(events: list[tuple[int, str]], n_samples: int, sr: int, lang: str = "en",

@@ -65,7 +65,8 @@ def clip_from_rig(samples: np.ndarray, stats, face_rig: np.ndarray, first_frame:
     all of it) and sliced to the bins the clip's windows need. Targets go through the rig
     function and are divided by the model's face offset scale.
     """
-    from . import features, rig
+    from ..head import rig
+    from . import features
     feats, windows = speech_inputs(samples, stats)
     context = features.CONTEXT
     n_total = windows.shape[0] - (context - 1)

@@ -1,6 +1,6 @@
 """The procedural performance corpus: speech with phone timings -> rig curves.
 
-    python -m voice2face.core.corpus --out DIR --minutes M [--engines festival,espeak]
+    python -m voice2face.core.corpus.build --out DIR --minutes M [--engines festival,espeak]
                                      [--real queen:80,fillets:45] [--augment-share 0.6] [--seed S] [--jobs 2]
 
 TTS engines (gold; flite is never used: its voices are the held-out test set):
@@ -43,12 +43,12 @@ from pathlib import Path
 import numpy as np
 import soundfile as sf
 
+from ..head.channels import FACE_CHANNELS, FPS, TONGUE_CHANNELS
+from ..runtime.files import write_atomic
+from ..runtime.phones import NEUTRAL_PHONE, normalize, unknown_phones
 from . import augment as aug
 from . import espeak
-from . import phonemes as ph
-from .channels import FACE_CHANNELS, FPS, TONGUE_CHANNELS
-from .files import write_atomic
-from .performance import Segment, Style, degrade_silver, frame_loudness, perform
+from .coarticulation import Segment, Style, degrade_silver, frame_loudness, perform
 from .real_clip import RealClip
 
 SR = 16000
@@ -315,7 +315,7 @@ def read_segs(path: Path, lang: str = "en") -> list[Segment]:
             if set(parts[2]) <= {"#"}:  # "#", "##": pauses
                 segs.append((start, end, "pau"))
             elif lang == "en":
-                segs.append((start, end, ph.normalize(parts[2])))
+                segs.append((start, end, normalize(parts[2])))
             else:
                 phones = espeak.to_phones(parts[2].rstrip("0123456789"), lang)
                 cuts = np.linspace(start, end, len(phones) + 1)
@@ -684,8 +684,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"[corpus] done: {len(index['utterances'])} utterances, {index['total_minutes']:.1f} min, "
           f"train {index['split']['train']}, val {index['split']['val']} (neutral {index['split']['val_neutral']})")
     print(json.dumps(index["summary"], indent=1))
-    if ph.unknown_phones:
-        print(f"[corpus] unknown phones mapped to {ph.NEUTRAL_PHONE}: {dict(ph.unknown_phones)}", file=sys.stderr)
+    if unknown_phones:
+        print(f"[corpus] unknown phones mapped to {NEUTRAL_PHONE}: {dict(unknown_phones)}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .channels import FPS
+from ..head.channels import FPS
 
 
 def curves_at_times(curves: np.ndarray, times: np.ndarray, fps: float = FPS) -> np.ndarray:

@@ -21,11 +21,12 @@ from typing import Callable
 import numpy as np
 import torch
 
-from . import channels, latent, rig
-from .audio import load_audio
+from ..corpus.coarticulation import STYLE_PRESETS, Style, frame_loudness, perform
+from ..head import channels, rig
+from ..runtime import style as latent
+from ..runtime.audio import load_audio
+from ..runtime.inference import Voice2FaceModel, generate
 from .dataset import Utterance, load_utterance
-from .inference import Voice2FaceModel, generate
-from .performance import STYLE_PRESETS, Style, frame_loudness, perform
 
 CI = {c: i for i, c in enumerate(channels.FACE_CHANNELS)}
 SMILE = [CI["mouthSmileLeft"], CI["mouthSmileRight"]]

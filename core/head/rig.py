@@ -8,7 +8,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from .channels import FACE_CHANNELS, FACE_SHAPE_KEYS, JAW_CHANNEL, JAW_MAX_ANGLE, TONGUE_CHANNELS
+from .channels import (
+    FACE_CHANNELS,
+    FACE_SHAPE_KEYS,
+    JAW_CHANNEL,
+    JAW_MAX_ANGLE,
+    TONGUE_CHANNELS,
+)
 from .template_head import active_vertices, template_head
 
 _JAW = FACE_CHANNELS.index(JAW_CHANNEL)
