@@ -3,7 +3,7 @@
     python bench/allphone_peer.py [--sets tts,real,queen] [--full] [--lw 2.0]
 
 Pocketsphinx's allphone search (its bundled en-us acoustic model, trained on far more speech than our
-corpus, with its phone n-gram: core/lip_seal's recognizer, on whose /p b m/ generation seals the lips)
+corpus, with its phone n-gram: core/runtime/lip_seals' phone recognizer, on whose /p b m/ generation seals the lips)
 decodes each clip; the frames whose time falls inside a recognized P, B or M count as "closed", and the
 same frame-level P / R / F1 over speech frames and event share as bench/eval_lipsync.py's closure
 columns are printed: the recognizer alone, without the cVAE. A rule-based lip-sync tool built on
@@ -14,19 +14,18 @@ flatter this row there; the TTS set's timings are the synthesizer's own.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import eval_sets  # noqa: E402  (also makes `voice2face` importable)
-from eval_lipsync import Tally  # noqa: E402
-
+from voice2face.bench import eval_sets
+from voice2face.bench.eval_lipsync import Tally
 from voice2face.core.runtime import features
-from voice2face.core.training import metrics  # noqa: E402
-from voice2face.core.runtime.lip_seals import LANGUAGE_WEIGHT, bilabial_frames, recognize  # noqa: E402
+from voice2face.core.runtime.lip_seals import (
+    LANGUAGE_WEIGHT,
+    bilabial_frames,
+    recognize,
+)
+from voice2face.core.training import metrics
 
 
 def score_set(items: list[eval_sets.EvalItem], lw: float) -> Tally:

@@ -26,22 +26,21 @@ segment edges) and an all-zero rig (the mouth never moves: what "no lip-sync" sc
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import eval_sets  # noqa: E402  (also makes `voice2face` importable)
-
+from voice2face.bench import eval_sets
 from voice2face.core.head import channels
-from voice2face.core.training import metrics  # noqa: E402
-from voice2face.core.runtime.inference import Voice2FaceModel, generate  # noqa: E402
-from voice2face.core.runtime.lip_seals import RECOGNIZERS  # noqa: E402
-from voice2face.core.runtime.transcript import TranscriptError  # noqa: E402
+from voice2face.core.runtime.inference import Voice2FaceModel
+from voice2face.core.runtime.lines import line_curves
+from voice2face.core.runtime.lip_seals import LIP_SEALS
+from voice2face.core.runtime.style import StyleChoice
+from voice2face.core.runtime.transcript import TranscriptError
+from voice2face.core.training import metrics
+from voice2face.weights_io.presets import choose_style
 
 ROOT = Path(__file__).resolve().parents[1]
 BUNDLE_CANDIDATES = (ROOT / "weights_io" / "bundled", ROOT / "data" / "train" / "bundle")
@@ -109,9 +108,8 @@ def find_bundle(explicit: str | None) -> Path:
 def untrained_model(seed: int = 0) -> Voice2FaceModel:
     """The bundle architecture with random weights: for timing and plumbing, never for quality."""
     import torch
-
-    from voice2face.core.runtime import features
     from voice2face.core.head import rig, template_head
+    from voice2face.core.runtime import features
     from voice2face.core.runtime.models import CVAE, CVAEConfig, FaceMesh2Rig
     from voice2face.core.runtime.tongue_mesh2rig import TongueMesh2Rig
 
@@ -129,21 +127,22 @@ def untrained_model(seed: int = 0) -> Voice2FaceModel:
         {"neutral": np.zeros(face.cfg.z_dim, np.float32)}).eval()
 
 
-def evaluate_set(model: Voice2FaceModel, z: np.ndarray, items: list[eval_sets.EvalItem],
-                 recognizer: str = "phones", transcripts: bool = False) -> tuple[dict[str, Tally], float, list[str]]:
+def evaluate_set(model: Voice2FaceModel, style: StyleChoice, items: list[eval_sets.EvalItem],
+                 lip_seals: str = "phones", transcripts: bool = False) -> tuple[dict[str, Tally], float, list[str]]:
     """Tallies for rows "model", "ground truth", "all-zero rig"; seconds spent in generate; and the clips
-    whose transcript could not be used (`transcripts`: they are sealed by `recognizer` instead)."""
+    whose transcript could not be used (`transcripts`: they are sealed by `lip_seals` instead)."""
     rows = {"model": Tally(), "ground truth": Tally(), "all-zero rig": Tally()}
     zero_gap = float(metrics.lip_gap(np.zeros((1, len(channels.FACE_CHANNELS))))[0])
     gen_s = 0.0
     refused = []
+    n_face = len(channels.FACE_CHANNELS)
     for it in items:
         t0 = time.perf_counter()
         try:
-            face = generate(model, it.samples, z, recognizer, it.text if transcripts else None).face
+            face = line_curves(model, it.samples, style, lip_seals, it.text if transcripts else None)[:, :n_face]
         except TranscriptError as e:
             refused.append(f"{it.id}: {e}")
-            face = generate(model, it.samples, z, recognizer).face
+            face = line_curves(model, it.samples, style, lip_seals)[:, :n_face]
         gen_s += time.perf_counter() - t0
         gt, _ = eval_sets.ground_truth(it)
         if len(face) != len(gt):
@@ -177,7 +176,7 @@ def print_table(name: str, items: list[eval_sets.EvalItem], rows: dict[str, Tall
         line = f"{label:14s} {p:6.3f} {r:6.3f} {f1:6.3f} {events:7.3f} {rest:6.3f}"
         if with_jitter:
             line += f" {t.jitter() / ref if ref else float('nan'):7.3f}"
-        med = lambda g: 1000 * float(np.median(np.concatenate(g))) if sum(map(len, g)) else float("nan")  # noqa: E731
+        med = lambda g: 1000 * float(np.median(np.concatenate(g))) if sum(map(len, g)) else float("nan")
         print(line + f" {med(t.gap_pbm):8.2f} {med(t.gap_other):9.2f}")
     by = rows["model"].f1_by_speaker
     print("model F1 by speaker: " + ", ".join(f"{s} {Tally.prf(*by[s])[2]:.3f}" for s in speakers))
@@ -191,7 +190,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--full", action="store_true", help="the whole TTS set (every voice x every sentence)")
     ap.add_argument("--untrained", action="store_true", help="random weights of the bundle architecture "
                                                              "(tests the bench and its speed, not a model)")
-    ap.add_argument("--lip-seals", default="phones", choices=RECOGNIZERS, help="whose /p b m/ seal the lips")
+    ap.add_argument("--lip-seals", default="phones", choices=LIP_SEALS, help="whose /p b m/ seal the lips")
     ap.add_argument("--transcripts", action="store_true", help="seal on each clip's text, force-aligned (the "
                     "sets' own transcripts; a clip whose text cannot be used is sealed by --lip-seals)")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
@@ -208,7 +207,7 @@ def main(argv: list[str] | None = None) -> None:
         model, source = load_bundle(folder), str(folder)
     if args.preset not in model.presets:
         raise SystemExit(f"preset {args.preset!r} is not in the model (it has: {', '.join(sorted(model.presets))})")
-    z = model.presets[args.preset]
+    style = choose_style(model, args.preset)
     print(f"model: {source}, preset {args.preset}, lip seals {'transcripts, else ' if args.transcripts else ''}"
           f"{args.lip_seals}, "
           f"TTS set {'full' if args.full else 'quick (--full for all)'}")
@@ -219,7 +218,7 @@ def main(argv: list[str] | None = None) -> None:
         if not args.full:
             items = eval_sets.quick_subset(items)
         load_s = time.perf_counter() - t0
-        rows, gen_s, refused = evaluate_set(model, z, items, args.lip_seals, args.transcripts)
+        rows, gen_s, refused = evaluate_set(model, style, items, args.lip_seals, args.transcripts)
         gen_total += gen_s
         audio_total += sum(i.duration_s for i in items)
         print_table(name, items, rows)

@@ -36,30 +36,19 @@ import json
 import re
 import shutil
 import subprocess
-import sys
 import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-
-try:  # the venv links the checkout as package `voice2face`; elsewhere link it as tests/conftest.py does
-    import voice2face  # noqa: F401
-except ImportError:
-    _ROOT = Path(__file__).resolve().parents[1]
-    _LINK = Path(tempfile.gettempdir()) / f"v2f-bench-pkg-{hashlib.sha1(str(_ROOT).encode()).hexdigest()[:10]}"
-    _LINK.mkdir(exist_ok=True)
-    if not (_LINK / "voice2face").exists():
-        (_LINK / "voice2face").symlink_to(_ROOT)
-    sys.path.insert(0, str(_LINK))
-
+from voice2face.core.corpus import acted_english as queen
+from voice2face.core.corpus import build as corpus
+from voice2face.core.corpus import coarticulation as performance
 from voice2face.core.runtime import audio, features
-from voice2face.core.corpus import build as corpus, coarticulation as performance
-from voice2face.core.corpus import acted_english as queen  # noqa: E402
-from voice2face.core.runtime.phones import BILABIALS, normalize  # noqa: E402
-from voice2face.core.runtime.files import write_atomic  # noqa: E402
-from voice2face.core.runtime.aligner import ALIGN_SILPROB, align_pocketsphinx  # noqa: E402
+from voice2face.core.runtime.aligner import ALIGN_SILPROB, align_pocketsphinx
+from voice2face.core.runtime.files import write_atomic
+from voice2face.core.runtime.phones import BILABIALS, normalize
 
 ROOT = Path(__file__).resolve().parents[1]
 CACHE = ROOT / "data" / "eval"

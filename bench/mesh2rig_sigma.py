@@ -35,23 +35,19 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import eval_sets  # noqa: E402,F401  (makes `voice2face` importable)
-
-import torch  # noqa: E402
-
-from voice2face.core.head import channels
+import torch
+from voice2face.core.head import (
+    channels,
+    rig,
+)
+from voice2face.core.runtime.models import FaceMesh2Rig
 from voice2face.core.training import metrics
-from voice2face.core.head import rig  # noqa: E402
-from voice2face.core.runtime.models import FaceMesh2Rig  # noqa: E402
-from voice2face.core.training.train import Mesh2RigTrainConfig, train_face_mesh2rig  # noqa: E402
+from voice2face.core.training.train import Mesh2RigTrainConfig, train_face_mesh2rig
 
 ROOT = Path(__file__).resolve().parents[1]
 SIGMAS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)  # paper Table 3

@@ -13,20 +13,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import eval_lipsync  # noqa: E402
-import eval_sets  # noqa: E402
-
-from voice2face.core.head import rig  # noqa: E402
-from voice2face.core.training.dataset import Utterance, load_utterance  # noqa: E402
-from voice2face.core.runtime.inference import Voice2FaceModel  # noqa: E402
-from voice2face.core.runtime.style import optimize_latent  # noqa: E402
-from voice2face.core.training.cli import neutral_clips  # noqa: E402
+from voice2face.bench import eval_lipsync, eval_sets
+from voice2face.core.head import rig
+from voice2face.core.runtime.inference import Voice2FaceModel
+from voice2face.core.runtime.style import optimize_latent
+from voice2face.core.training.cli import neutral_clips
+from voice2face.core.training.dataset import Utterance, load_utterance
 
 
 def neutral_lines(corpus: Path, model: Voice2FaceModel) -> list[Utterance]:

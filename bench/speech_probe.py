@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import re
-import sys
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -28,14 +27,16 @@ from typing import Callable
 
 import numpy as np
 import torch
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import eval_sets  # noqa: E402  (also makes `voice2face` importable)
-from eval_lipsync import Tally  # noqa: E402
-
+from voice2face.bench import eval_sets
+from voice2face.bench.eval_lipsync import Tally
 from voice2face.core.runtime import audio, features
-from voice2face.core.training import metrics  # noqa: E402
-from voice2face.core.runtime.models import CVAEConfig, FrequencyStack, TimeStack, init_leaky  # noqa: E402
+from voice2face.core.runtime.models import (
+    CVAEConfig,
+    FrequencyStack,
+    TimeStack,
+    init_leaky,
+)
+from voice2face.core.training import metrics
 
 ROOT = Path(__file__).resolve().parents[1]
 THRESHOLDS = (0.2, 0.3, 0.4, 0.5)

@@ -89,11 +89,11 @@ def make_audio(n_short: int = 200, seed: int = 0) -> tuple[Path, list[Path]]:
 
 # --- the two implementations ------------------------------------------------------------------------
 
-def per_frame_curves(model, samples: np.ndarray, z: np.ndarray, timings: dict, recognizer: str = "phones"):
+def per_frame_curves(model, samples: np.ndarray, z: np.ndarray, timings: dict, lip_seals: str = "phones"):
     """The straightforward implementation: one frame at a time, each window from the features."""
     import torch
-    from voice2face.core.runtime import lip_seals as lip_seal
     from voice2face.core.runtime.inference import RigCurves, speech_inputs
+    from voice2face.core.runtime.lip_seals import sealed
 
     t = time.process_time()
     feats, windows = speech_inputs(samples, model.stats)
@@ -120,7 +120,7 @@ def per_frame_curves(model, samples: np.ndarray, z: np.ndarray, timings: dict, r
     timings["network"] = timings.get("network", 0.0) + net
     timings["mesh2rig"] = timings.get("mesh2rig", 0.0) + m2r
     t = time.process_time()
-    face, seal = lip_seal.sealed(face, samples, recognizer)
+    face, seal = sealed(face, samples, lip_seals)
     timings["phones"] = timings.get("phones", 0.0) + time.process_time() - t
     return RigCurves(face, tongue, seal)
 
@@ -169,9 +169,9 @@ class Keyer:
 
 # --- measuring -----------------------------------------------------------------------------------------
 
-def run_set(model, z, paths, keyer, baseline_paths, fp: str, recognizer: str = "phones") -> dict:
-    from voice2face.core.runtime import audio, batch
+def run_set(model, z, paths, keyer, baseline_paths, fp: str, lip_seals: str = "phones") -> dict:
     from voice2face.core.head import channels
+    from voice2face.core.runtime import audio, batch
     from voice2face.core.runtime.inference import rig_curves
     fast = {s: 0.0 for s in STAGES}
     base = {s: 0.0 for s in STAGES}
@@ -185,10 +185,10 @@ def run_set(model, z, paths, keyer, baseline_paths, fp: str, recognizer: str = "
         fast["decode"] += dec
         seconds = len(x) / audio.SAMPLE_RATE
         audio_s += seconds
-        c = rig_curves(model, x, z, timings=fast, recognizer=recognizer)
+        c = rig_curves(model, x, z, timings=fast, lip_seals=lip_seals)
         t = time.process_time()
         values = np.concatenate([c.face, c.tongue], 1)
-        doc = batch.curve_document(p.stem, 30, names, values, str(p), seconds, fp, "neutral", recognizer)
+        doc = batch.curve_document(p.stem, 30, names, values, str(p), seconds, fp, "neutral", lip_seals)
         batch.dumps_curves(doc)
         fast["curves"] += time.process_time() - t
         t = time.process_time()
@@ -198,7 +198,7 @@ def run_set(model, z, paths, keyer, baseline_paths, fp: str, recognizer: str = "
             base["decode"] += dec
             base["curves"] += fast["curves"] / (i + 1)  # same code in both: its running mean
             base_audio_s += seconds
-            b = per_frame_curves(model, x, z, base, recognizer)
+            b = per_frame_curves(model, x, z, base, lip_seals)
             bvals = np.concatenate([b.face, b.tongue], 1)
             max_diff = max(max_diff, float(np.abs(bvals - values).max()))
             t = time.process_time()
@@ -233,7 +233,6 @@ import sys, time, json
 t0 = time.perf_counter()
 import bpy
 t_bpy = time.perf_counter()
-sys.path.insert(0, sys.argv[2])
 import voice2face
 voice2face.register()
 t_reg = time.perf_counter()
@@ -259,7 +258,12 @@ print(json.dumps({"import_bpy": t_bpy - t0, "register": t_reg - t_bpy, "model_lo
 
 
 def child_env(threads: int) -> dict:
-    return dict(os.environ, OMP_NUM_THREADS=str(threads),
+    """A fresh process's environment: the thread count, its own Blender user folder, and `voice2face` found
+    where this process found it."""
+    import voice2face
+    here = str(Path(voice2face.__path__[0]).parent)  # the folder holding the `voice2face` link, not resolved
+    path = os.pathsep.join([here] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])
+    return dict(os.environ, OMP_NUM_THREADS=str(threads), PYTHONPATH=path,
                 BLENDER_USER_RESOURCES=tempfile.mkdtemp(prefix="v2f-bench-blender-"))
 
 
@@ -287,10 +291,8 @@ def hour_check(long_path: Path, threads: int) -> dict:
 
 
 def first_result(threads: int) -> dict:
-    link = Path(tempfile.mkdtemp(prefix="v2f-bench-pkg-"))
-    (link / "voice2face").symlink_to(ROOT)
     t = time.perf_counter()
-    r = subprocess.run([sys.executable, "-c", FIRST_CHILD, str(ROOT / "samples" / "sample_line.wav"), str(link)],
+    r = subprocess.run([sys.executable, "-c", FIRST_CHILD, str(ROOT / "samples" / "sample_line.wav")],
                        capture_output=True, text=True, env=child_env(threads), cwd=tempfile.gettempdir())
     wall = time.perf_counter() - t
     if r.returncode != 0:
@@ -326,13 +328,13 @@ def print_table(results: dict) -> None:
 
 
 def main(argv=None) -> int:
-    from voice2face.core.runtime.lip_seals import RECOGNIZERS
+    from voice2face.core.runtime.lip_seals import LIP_SEALS
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (CPU time counts all of them)")
     ap.add_argument("--baseline-lines", type=int, default=20, help="short lines the slow baseline runs on")
     ap.add_argument("--short-lines", type=int, default=200)
     ap.add_argument("--skip-hour", action="store_true")
-    ap.add_argument("--lip-seals", default="phones", choices=RECOGNIZERS, help="whose p, b, m seal the lips")
+    ap.add_argument("--lip-seals", default="phones", choices=LIP_SEALS, help="whose p, b, m seal the lips")
     args = ap.parse_args(argv)
     os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="v2f-bench-blender-"))
     import torch

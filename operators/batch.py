@@ -17,7 +17,7 @@ import numpy as np
 from ..core.head import channels
 from ..core.runtime.batch import Line, Problem, read_curves
 from ..core.runtime.retime import curves_at_times
-from . import keying, targets
+from . import keying, sound, targets
 from .blender_head import build_template_head
 
 
@@ -68,7 +68,7 @@ def character(scene, name: str, log: Callable[[str], None] = print) -> targets.C
 def key_curves(line_id: str, doc: dict, chans: list[keying.ChannelTarget], scene) -> bpy.types.Action:
     """Key a curve document onto the resolved targets: one Action 'V2F_<line>' with a fake user,
     starting at the scene's first frame, at the scene's frame rate."""
-    fps = scene.render.fps / scene.render.fps_base
+    fps = sound.scene_fps(scene)
     n = max(1, math.ceil(doc["audio"]["seconds"] * fps))
     values = curves_at_times(np.asarray(doc["values"], np.float32), np.arange(n) / fps, float(doc["fps"]))
     by_name = dict(zip(doc["channels"], values.T))

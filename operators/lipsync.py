@@ -9,12 +9,10 @@ import time
 from dataclasses import dataclass
 
 import bpy
-import numpy as np
 
 from ..core.head import channels
-from ..core.runtime.inference import generate
+from ..core.runtime.lines import LINE_CHANNELS, line_curves
 from ..core.runtime.retime import curves_at_times
-from ..core.runtime.style import apply_intensity
 from ..weights_io.bundle import BUNDLED, cached_bundle
 from ..weights_io.presets import choose_style
 from . import keying, sound, targets
@@ -70,11 +68,9 @@ def generate_for_strip(context, strip_name: str = "") -> LipSyncResult:
     model = cached_bundle(settings.bundle_dir or BUNDLED)
     style = scene_style(settings, model)
     transcript = strip.voice2face_transcript.strip() or None
-    curves = generate(model, samples, style.z, settings.lip_seals.lower(), transcript)
+    curves = line_curves(model, samples, style, settings.lip_seals.lower(), transcript)
     frames, times = sound.strip_frames(strip, scene)
-    out = np.concatenate([style.face_output(curves), curves.tongue], 1)
-    values = curves_at_times(apply_intensity(out, style.intensity), times)
-    by_name = dict(zip(channels.FACE_CHANNELS + channels.TONGUE_CHANNELS, values.T))
+    by_name = dict(zip(LINE_CHANNELS, curves_at_times(curves, times).T))
     targets.use_euler_jaw(chans)
     action, kept = keying.key_line(strip.name, chans, frames, by_name)
     return LipSyncResult(action, len(frames), len(chans), missing, kept, time.perf_counter() - t0, style.label)

@@ -17,8 +17,13 @@ def strip_samples(strip) -> np.ndarray:
     return audio.load_audio(bpy.path.abspath(sound.filepath, library=sound.library))
 
 
+def scene_fps(scene) -> float:
+    """The scene's frame rate in frames per second (29.97 is 30000 / 1001: fps / fps_base)."""
+    return scene.render.fps / scene.render.fps_base
+
+
 def strip_frames(strip, scene) -> tuple[np.ndarray, np.ndarray]:
     """Scene frames the strip covers (trim included) and the audio time in seconds at each."""
-    fps = scene.render.fps / scene.render.fps_base
+    fps = scene_fps(scene)
     frames = np.arange(strip.frame_final_start, strip.frame_final_end, dtype=np.float64)
     return frames, (frames - strip.frame_start) / fps + strip.sound_offset

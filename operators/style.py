@@ -40,17 +40,10 @@ def fit_correction(model, refs, z):
     import numpy as np
 
     from ..core.head import channels
-    from ..core.runtime.inference import generate
-    from ..core.runtime.style import fit_rig_correction
-    gen = [generate(model, r.samples, z).face[r.first_frame:r.first_frame + r.n_frames] for r in refs]
-    target = [r.values for r in refs]
+    from ..core.runtime.style import fit_style_correction
     keyed = np.array([any(c not in r.filled for r in refs) for c in channels.FACE_CHANNELS])
-    corr = fit_rig_correction(gen, target, keyed)
-    before = float(np.mean([((g - t) ** 2).mean() for g, t in zip(gen, target)]))
-    after = float(np.mean([((corr.apply(g) - t) ** 2).mean() for g, t in zip(gen, target)]))
-    big = np.argsort(-np.abs(corr.bias) - np.abs(corr.gain - 1))[:3]
-    shown = ", ".join(f"{channels.FACE_CHANNELS[i]} x{corr.gain[i]:.2f}{corr.bias[i]:+.2f}" for i in big)
-    return corr, f"rig-space MSE with z {before:.4f} -> {after:.4f} with the rig correction ({shown})"
+    fit = fit_style_correction(model, z, [(r.samples, r.first_frame, r.values) for r in refs], keyed)
+    return fit.correction, fit.summary(channels.FACE_CHANNELS)
 
 
 class VOICE2FACE_OT_add_reference(bpy.types.Operator):

@@ -111,7 +111,7 @@ def reference_clip(context, ref, model, index: int = 0, neutral_z: np.ndarray | 
         raise LookupError(f"{label}: frames {ref.frame_start}-{ref.frame_end} are outside the Action, which is "
                           f"keyed over frames {lo:g}-{hi:g}")
     samples, audio_frame, audio_offset = _reference_audio(scene, ref, label)
-    fps = scene.render.fps / scene.render.fps_base
+    fps = sound.scene_fps(scene)
     t_start = (ref.frame_start - audio_frame) / fps + audio_offset
     t_end = (ref.frame_end - audio_frame) / fps + audio_offset
     duration = len(samples) / audio.SAMPLE_RATE

@@ -35,21 +35,10 @@ ROOT = Path(__file__).resolve().parents[1]
 IN_BLENDER = "bpy" in sys.modules and bool(getattr(sys.modules["bpy"].app, "binary_path", ""))
 
 
-def import_package():
-    """Import this checkout as package `voice2face` (no bpy needed for the curve files)."""
-    try:
-        import voice2face  # noqa: F401  (installed by ./dev setup, or already imported)
-        if Path(voice2face.__file__).resolve().parent == ROOT:
-            return voice2face
-    except ImportError:
-        pass
-    for name in [m for m in sys.modules if m == "voice2face" or m.startswith("voice2face.")]:
-        del sys.modules[name]
-    link_dir = Path(tempfile.mkdtemp(prefix="v2f-batch-pkg-"))
-    (link_dir / "voice2face").symlink_to(ROOT)
-    sys.path.insert(0, str(link_dir))
-    import voice2face
-    return voice2face
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # scripts/ itself, also under `blender --python`
+from checkout import import_checkout  # noqa: E402
+
+import_checkout()
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
@@ -158,7 +147,6 @@ def main(argv: list[str]) -> int:
               "or put them on PYTHONPATH)", file=sys.stderr)
         return 2
     torch.set_num_threads(args.threads)
-    import_package()
     from voice2face.core.runtime import batch
     from voice2face.weights_io.bundle import BUNDLED, BundleError, cached_bundle
 

@@ -22,12 +22,14 @@ ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "samples" / "sample_line.wav"
 
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # scripts/ itself, also under `blender --python`
+from checkout import import_checkout  # noqa: E402
+
+import_checkout()
+
+
 def import_addon():
-    """Import this checkout as package `voice2face` (Blender's name for it) and register it."""
-    link_dir = Path(tempfile.mkdtemp(prefix="v2f-demo-pkg-"))
-    (link_dir / "voice2face").symlink_to(ROOT)
-    sys.path.insert(0, str(link_dir))
-    sys.path.insert(0, str(ROOT / "scripts"))
+    """Register this checkout's add-on (imported as `voice2face`, Blender's name for it)."""
     import voice2face
     voice2face.register()
     return voice2face
@@ -49,9 +51,9 @@ def main(argv: list[str]) -> int:
     os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="v2f-demo-blender-"))
     import bpy
     import_addon()
-    import preview
     from voice2face.core.head import channels
     from voice2face.operators import keying, targets
+    from voice2face.scripts import preview
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
@@ -97,8 +99,8 @@ def side_by_side(scene, head, strip, names, picks, text, args, keying, targets) 
     """The same line generated in two style presets; each picked frame rendered in both, next to each other."""
     import bpy
     import numpy as np
-    import preview
     from voice2face.operators.settings import preset_names
+    from voice2face.scripts import preview
     settings = scene.voice2face
     unknown = [n for n in names if n not in preset_names(settings)]
     if unknown:

@@ -21,21 +21,13 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _import_package():
-    """This checkout as package `voice2face` (what Blender calls it)."""
-    try:
-        import voice2face  # noqa: F401  (./dev setup links it into the venv)
-    except ImportError:
-        import tempfile
-        link_dir = Path(tempfile.mkdtemp(prefix="v2f-presets-pkg-"))
-        (link_dir / "voice2face").symlink_to(ROOT)
-        sys.path.insert(0, str(link_dir))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # scripts/ itself, also under `blender --python`
+from checkout import import_checkout  # noqa: E402
 
-
-_import_package()
-from voice2face.core.training import presets as style_presets  # noqa: E402
-from voice2face.core.runtime.audio import load_audio  # noqa: E402
+import_checkout()
 from voice2face.core.corpus.coarticulation import STYLE_PRESETS  # noqa: E402
+from voice2face.core.runtime.audio import load_audio  # noqa: E402
+from voice2face.core.training import presets as style_presets  # noqa: E402
 from voice2face.weights_io.bundle import load_bundle, model_fingerprint, save_bundle  # noqa: E402
 
 

@@ -37,8 +37,7 @@ def main(argv: list[str]) -> int:
     import torch
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     import bpy
-    sys.path.insert(0, str(ROOT / "scripts"))
-    from demo import import_addon
+    from voice2face.scripts.demo import import_addon
     import_addon()
     from voice2face.core.head import channels
     from voice2face.operators.style_refs import action_channelbags, face_fcurves

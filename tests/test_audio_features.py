@@ -5,7 +5,6 @@ import time
 import numpy as np
 import pytest
 import soundfile as sf
-
 from voice2face.core.runtime import audio, features
 from voice2face.core.runtime.audio import SAMPLE_RATE, AudioError
 from voice2face.core.runtime.features import CONTEXT, HOP, N_FEATURES, WINDOW_BINS

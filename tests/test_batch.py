@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import soundfile as sf
-
 from voice2face.core.runtime import audio, batch, features, inference
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -7,11 +7,14 @@ import shutil
 import numpy as np
 import pytest
 import soundfile as sf
-
-from voice2face.core.corpus import augment as ag, build as corpus, espeak, coarticulation as pf, visemes as ph
+from voice2face.core.corpus import augment as ag
+from voice2face.core.corpus import build as corpus
+from voice2face.core.corpus import coarticulation as pf
+from voice2face.core.corpus import espeak
+from voice2face.core.corpus import visemes as ph
+from voice2face.core.head.channels import FACE_CHANNELS, TONGUE_CHANNELS
 from voice2face.core.runtime import phones
 from voice2face.core.training import metrics
-from voice2face.core.head.channels import FACE_CHANNELS, TONGUE_CHANNELS
 
 JAW = FACE_CHANNELS.index("jawOpen")
 CLOSE = FACE_CHANNELS.index("mouthClose")

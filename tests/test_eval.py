@@ -1,20 +1,17 @@
 """The evaluation's plumbing: closure scoring, the TTS ground truth, the pocketsphinx alignment."""
 import importlib
 import shutil
-import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 import pytest
-
+from voice2face.bench import eval_sets
+from voice2face.core.corpus import acted_english as queen
+from voice2face.core.corpus import build as corpus
 from voice2face.core.head import channels
-from voice2face.core.corpus import build as corpus, acted_english as queen
-from voice2face.core.training import metrics
 from voice2face.core.runtime.phones import BILABIALS
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-eval_sets = importlib.import_module("eval_sets")
+from voice2face.core.training import metrics
 
 FPS = channels.FPS
 needs_pocketsphinx = pytest.mark.skipif(importlib.util.find_spec("pocketsphinx") is None,
@@ -129,7 +126,7 @@ def test_pocketsphinx_alignment_of_goforward():
     assert abs(m - spoken[-1][0]) < 1e-6
     # the pauses are quiet (away from their edges: the final /z/ rings on ~0.1 s past the aligner's
     # end of "meters") and the words are not
-    energy = lambda s, e: float(np.mean(samples[int(s * 16000):int(e * 16000)] ** 2))  # noqa: E731
+    energy = lambda s, e: float(np.mean(samples[int(s * 16000):int(e * 16000)] ** 2))
     sil = [energy(s + 0.15, e - 0.1) for s, e, p in phones if p == "pau" and e - s > 0.3]
     assert len(sil) >= 2
     speech = energy(spoken[0][0], spoken[-1][1])

@@ -4,8 +4,8 @@ import ctypes.util
 
 import numpy as np
 import pytest
-
-from voice2face.core.corpus import build as corpus, acted_dutch as fillets
+from voice2face.core.corpus import acted_dutch as fillets
+from voice2face.core.corpus import build as corpus
 
 HAVE_DATA = (fillets.ROOT / "sound").is_dir() and any((fillets.ROOT / "script").glob("*/dialogs_nl.lua"))
 needs_data = pytest.mark.skipif(not HAVE_DATA, reason=f"fillets-ng-data-nl is not installed ({fillets.ROOT})")

@@ -1,15 +1,9 @@
 """bench/mesh2rig_sigma.py (paper Table 3): a row per σ, training helps, reruns reuse the checkpoints."""
-import importlib
-import sys
-from pathlib import Path
 
 import numpy as np
-
+from voice2face.bench import mesh2rig_sigma as bench
 from voice2face.core.head import channels, rig
 from voice2face.core.runtime.models import FaceMesh2Rig
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-bench = importlib.import_module("mesh2rig_sigma")
 
 
 def _synthetic(n=240, seed=0):

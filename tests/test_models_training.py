@@ -11,16 +11,25 @@ import numpy as np
 import pytest
 import torch
 from scipy.ndimage import gaussian_filter1d
-
-from voice2face.core.runtime import features
 from voice2face.core.head.channels import FACE_CHANNELS
-from voice2face.core.training.dataset import Utterance
+from voice2face.core.runtime import features
 from voice2face.core.runtime.inference import decode_offsets, generate
 from voice2face.core.runtime.models import CVAE, CVAEConfig, FaceMesh2Rig
 from voice2face.core.runtime.tongue_mesh2rig import TongueMesh2Rig
-from voice2face.weights_io.bundle import MANIFEST, TENSORS, BundleError, load_bundle, save_bundle
-from voice2face.core.training.train import (CVAETrainConfig, Mesh2RigTrainConfig, train_cvae,
-                                      train_face_mesh2rig)
+from voice2face.core.training.dataset import Utterance
+from voice2face.core.training.train import (
+    CVAETrainConfig,
+    Mesh2RigTrainConfig,
+    train_cvae,
+    train_face_mesh2rig,
+)
+from voice2face.weights_io.bundle import (
+    MANIFEST,
+    TENSORS,
+    BundleError,
+    load_bundle,
+    save_bundle,
+)
 
 D = 12
 
@@ -185,9 +194,9 @@ def test_one_command_makes_a_bundle_with_every_preset(tmp_path, monkeypatch):
     """./dev train end to end at toy size: corpus (TTS + a real-speech source), all four networks,
     neutral and the bundled style presets, a bundle that loads and generates."""
     from voice2face.core.corpus import build as corpus
-    from voice2face.core.training import cli as train_cli
     from voice2face.core.corpus.coarticulation import STYLE_PRESETS
     from voice2face.core.corpus.real_clip import RealClip
+    from voice2face.core.training import cli as train_cli
     from voice2face.weights_io.bundle import load_bundle
 
     def fake_clips(cache, minutes, log=print):

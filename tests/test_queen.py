@@ -4,7 +4,6 @@ import json
 
 import numpy as np
 import pytest
-
 from voice2face.core.corpus import acted_english as queen
 
 pytestmark = pytest.mark.skipif(not queen.QUEEN_1C.is_file(),

@@ -1,16 +1,10 @@
 """bench/speech_probe.py: its batches label the frames their windows belong to, and it learns a cue."""
-import importlib
-import sys
-from pathlib import Path
 
 import numpy as np
 import torch
-
+from voice2face.bench import speech_probe as probe
 from voice2face.core.runtime import features
 from voice2face.core.runtime.models import CVAEConfig
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-probe = importlib.import_module("speech_probe")
 
 SMALL = CVAEConfig(out_dim=1, time_channels=16, lstm_hidden=16, fc_hidden=16)
 

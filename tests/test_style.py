@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 import soundfile as sf
 import torch
-
 from voice2face.core.head import channels
 from voice2face.core.runtime import style as latent
 from voice2face.core.runtime.audio import load_audio

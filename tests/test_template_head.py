@@ -1,9 +1,13 @@
 """Template head and rig function: geometry sanity, lip behaviour, and Blender == numpy rig."""
 import numpy as np
 import pytest
-
 from voice2face.core.head import channels, rig
-from voice2face.core.head.template_head import CLOSE_SEAL_JAW, active_vertices, fingerprint, template_head
+from voice2face.core.head.template_head import (
+    CLOSE_SEAL_JAW,
+    active_vertices,
+    fingerprint,
+    template_head,
+)
 
 HEAD = template_head()
 

@@ -1,15 +1,10 @@
 """core/transcript: a line's text becomes dictionary words (digits spelled out), or a refusal that says why."""
-import importlib
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-
+from voice2face.bench import eval_sets
 from voice2face.core.runtime import transcript
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-eval_sets = importlib.import_module("eval_sets")
 
 
 @pytest.mark.parametrize("n, words", [(0, "zero"), (7, "seven"), (13, "thirteen"), (40, "forty"), (45, "forty five"),
@@ -51,7 +46,8 @@ FAST_LINE = Path(__file__).parent / "data" / "fast_line.wav"  # a fast espeak-ng
 
 
 def test_a_fast_line_the_default_beams_lose_is_still_aligned(monkeypatch):
-    from voice2face.core.runtime import audio, aligner as pocketsphinx_align
+    from voice2face.core.runtime import aligner as pocketsphinx_align
+    from voice2face.core.runtime import audio
 
     samples = audio.load_audio(FAST_LINE)
     text = "A tiny doctor moved every quiet beach."

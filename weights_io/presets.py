@@ -21,11 +21,10 @@ from typing import Mapping
 import numpy as np
 
 from ..core.head.channels import FACE_CHANNELS
-from ..core.runtime.inference import RigCurves
-from ..core.runtime.lip_seals import seal_lips
 from ..core.runtime.style import (
     MAX_INTENSITY,
     RigCorrection,
+    StyleChoice,
     blend_corrections,
     style_latent,
 )
@@ -88,27 +87,12 @@ def lookup_preset(model, name: str, scene_presets: Mapping[str, Preset] | None =
     raise PresetError(f"Style preset '{name}' does not exist (available: {', '.join(have)})")
 
 
-@dataclass
-class StyleChoice:
-    z: np.ndarray
-    intensity: float
-    label: str
-    correction: RigCorrection | None = None
-
-    def face_output(self, curves: RigCurves) -> np.ndarray:
-        """The generated face rig values as this style delivers them (before intensity): its rig
-        correction, then the lip seals again, which a correction of the jaw or mouthClose would undo."""
-        if self.correction is None:
-            return curves.face
-        return seal_lips(self.correction.apply(curves.face), curves.seal)
-
-
 def choose_style(model, preset: str, scene_presets: Mapping[str, Preset] | None = None, blend_with: str = "",
                  blend: float = 0.0, intensity: float = 1.0) -> StyleChoice:
     """What Generate uses: z = (1 - blend) z(preset) + blend z(blend_with), and the output intensity.
 
     blend 0 (or no second preset) is exactly the first preset; blend 1 exactly the second.
-    intensity scales the rig output around rest (core.latent.apply_intensity).
+    intensity scales the rig output around rest (core.runtime.style.apply_intensity).
     """
     p1 = lookup_preset(model, preset, scene_presets)
     label, n = preset, len(FACE_CHANNELS)

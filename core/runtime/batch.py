@@ -18,7 +18,7 @@ line gives the same bytes whatever the number of workers or shards.
 
 Transcripts: a line's English text, from the manifest's `text` column or, for a folder, the `.txt` file beside
 its audio file (same name). A line with one is sealed on the text's force-aligned p, b, m instead of a
-recognizer's (`lip_seal.seal_weights`); a text that cannot be used fails that line with the reason.
+recognizer's (`lip_seals.seal_weights`); a text that cannot be used fails that line with the reason.
 
 Resume ledger: `<out>/ledger/<shard>.jsonl`, one JSON object per finished line, appended by the
 process that made it (so concurrent workers and cluster jobs never write the same file). A line
@@ -42,6 +42,7 @@ from urllib.parse import quote
 import numpy as np
 
 from .files import write_atomic
+from .progress import format_seconds
 
 FORMAT = "voice2face-curves"
 VERSION = 1
@@ -358,13 +359,6 @@ class Ledger:
 # ---------------------------------------------------------------------------------------------
 # Progress and summary
 
-def _clock(s: float) -> str:
-    if s != s or s == float("inf"):
-        return "?"
-    s = max(0, int(round(s)))
-    return f"{s // 3600:d}:{s % 3600 // 60:02d}:{s % 60:02d}"
-
-
 class BatchProgress:
     """Lines done, failed, throughput and time left: redrawn in place on a terminal, a log line
     every `every_s` seconds otherwise (cluster logs)."""
@@ -397,7 +391,7 @@ class BatchProgress:
         filled = int(width * finished / max(self.total, 1))
         return (f"[{'#' * filled}{'.' * (width - filled)}] {finished}/{self.total} lines "
                 f"({self.done} done, {self.skipped} skipped, {self.failed} failed) | {rate:.2f} lines/s, "
-                f"{self.audio_s / elapsed:.1f} audio-s/s | elapsed {_clock(elapsed)} left {_clock(left)}")
+                f"{self.audio_s / elapsed:.1f} audio-s/s | elapsed {format_seconds(elapsed)} left {format_seconds(left)}")
 
     def draw(self, force: bool = False) -> None:
         now = time.monotonic()
@@ -491,7 +485,7 @@ def generate_line(line: Line, model, style, preset: str, model_fp: str, out: Pat
     """
     from ..head import channels
     from .audio import SAMPLE_RATE, AudioError, load_audio
-    from .inference import rig_curves
+    from .lines import LINE_CHANNELS, line_curves
     from .transcript import TranscriptError
     from .whisper_words import RecognizerError
 
@@ -499,12 +493,11 @@ def generate_line(line: Line, model, style, preset: str, model_fp: str, out: Pat
     try:
         samples = load_audio(line.audio, max_seconds=max_seconds)
         stamp = audio_stamp(line.audio)
-        curves = rig_curves(model, samples, style.z, recognizer=lip_seals, transcript=line.text or None)
+        values = line_curves(model, samples, style, lip_seals, line.text or None)
         seconds = len(samples) / SAMPLE_RATE
         fps = int(channels.FPS) if float(channels.FPS).is_integer() else channels.FPS
-        doc = curve_document(line.id, fps, channels.FACE_CHANNELS + channels.TONGUE_CHANNELS,
-                             np.concatenate([style.face_output(curves), curves.tongue], 1), str(line.audio),
-                             seconds, model_fp, preset, lip_seals, line.text)
+        doc = curve_document(line.id, fps, LINE_CHANNELS, values, str(line.audio), seconds, model_fp, preset,
+                             lip_seals, line.text)
         path = curve_path(out, line.id)
         data = write_curves(path, doc)
         ledger.add({"line": line.id, "audio": stamp, "model": model_fp, "preset": preset, "lip_seals": lip_seals,

@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 
 from . import features
-from . import lip_seals as lip_seal
+from .lip_seals import seal_lips, seal_weights, sealed
 from .models import CVAE, GOLD, FaceMesh2Rig
 from .tongue_mesh2rig import TongueMesh2Rig
 
@@ -47,7 +47,7 @@ class RigCurves:
 
     face: np.ndarray    # (n_frames, len(FACE_CHANNELS)), lips sealed by `seal`
     tongue: np.ndarray  # (n_frames, len(TONGUE_CHANNELS))
-    seal: np.ndarray    # (n_frames,) lip_seal.seal_weights: re-applied after a style's rig correction
+    seal: np.ndarray    # (n_frames,) lip_seals.seal_weights: re-applied after a style's rig correction
 
 
 def speech_inputs(samples: np.ndarray, stats: features.FeatureStats) -> tuple[torch.Tensor, torch.Tensor]:
@@ -90,28 +90,28 @@ def decode_offsets(cvae: CVAE, feats: torch.Tensor, windows: torch.Tensor, z: to
 
 @torch.no_grad()
 def generate(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None = None,
-             recognizer: str = "phones", transcript: str | None = None) -> RigCurves:
+             lip_seals: str = "phones", transcript: str | None = None) -> RigCurves:
     """16 kHz mono speech -> face and tongue rig curves at 30 fps.
 
     z is the face style latent (a preset's vector); None means the bundled "neutral" preset.
-    The tongue decoder always uses z = 0 (paper 3.1.2). `recognizer` is the one whose /p b m/
-    seal the lips (`lip_seal.RECOGNIZERS`); a `transcript` (the line's English text) seals them on its
-    aligned /p b m/ instead (`lip_seal.seal_weights`). Runs the folded fast path (`rig_curves`);
+    The tongue decoder always uses z = 0 (paper 3.1.2). `lip_seals` chooses whose /p b m/
+    seal the lips (`lip_seals.LIP_SEALS`); a `transcript` (the line's English text) seals them on its
+    aligned /p b m/ instead (`lip_seals.seal_weights`). Runs the folded fast path (`rig_curves`);
     `generate_unfolded` is the same computation through the meshes.
     """
-    return rig_curves(model, samples, z, recognizer=recognizer, transcript=transcript)
+    return rig_curves(model, samples, z, lip_seals=lip_seals, transcript=transcript)
 
 
 @torch.no_grad()
 def generate_unfolded(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None = None,
-                      recognizer: str = "phones", transcript: str | None = None) -> RigCurves:
+                      lip_seals: str = "phones", transcript: str | None = None) -> RigCurves:
     """The reference path: decoders -> full face/tongue meshes -> Mesh2Rigs (what `rig_curves` folds)."""
     feats, windows = speech_inputs(samples, model.stats)
     face_z = torch.as_tensor(_face_z(model, z))
     face = model.face_m2r(decode_offsets(model.face, feats, windows, face_z)).clamp(0, 1)
     tongue_off = decode_offsets(model.tongue, feats, windows, torch.zeros(model.tongue.cfg.z_dim))
     tongue = model.tongue_m2r(tongue_off.numpy() * model.tongue_scale)
-    face, seal = lip_seal.sealed(face.numpy(), samples, recognizer, transcript)
+    face, seal = sealed(face.numpy(), samples, lip_seals, transcript)
     return RigCurves(face, np.clip(tongue, 0, 1), seal)
 
 
@@ -220,7 +220,7 @@ class _Clock:
 
 @torch.no_grad()
 def rig_curves(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None = None,
-               timings: dict | None = None, frame_chunk: int | None = None, recognizer: str = "phones",
+               timings: dict | None = None, frame_chunk: int | None = None, lip_seals: str = "phones",
                transcript: str | None = None) -> RigCurves:
     """The fast inference path: speech -> rig curves without ever forming a mesh.
 
@@ -228,8 +228,8 @@ def rig_curves(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None
     frequency stacks run once per 8 ms bin the chunk's windows reach, the time stacks once per
     window, the LSTMs over 3 window codes per frame, and the folded output layers (see
     `FoldedHeads`). Memory is bounded by the chunk, not the clip, and chunking does not change
-    the result. The lips are sealed where `recognizer` hears /p b m/, or where a `transcript` aligns
-    them (`lip_seal.seal_weights`); those weights come first, so a transcript that cannot be used is
+    the result. The lips are sealed where the `lip_seals` choice hears /p b m/, or where a `transcript` aligns
+    them (`lip_seals.seal_weights`); those weights come first, so a transcript that cannot be used is
     refused before the network runs.
     `timings` (a dict), if given, accumulates CPU seconds for "features", "network", "mesh2rig"
     and "phones" (the recognizer and the seal).
@@ -247,7 +247,7 @@ def rig_curves(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None
     face = np.empty((n_frames, model.face_m2r.n_channels), np.float32)
     tongue = np.empty((n_frames, model.tongue_m2r.coef.shape[1]), np.float32)
     clock.lap("features")
-    seal = lip_seal.seal_weights(samples, n_frames, recognizer, transcript)
+    seal = seal_weights(samples, n_frames, lip_seals, transcript)
     clock.lap("phones")
     for lo in range(0, n_frames, chunk):
         hi = min(n_frames, lo + chunk)
@@ -265,6 +265,6 @@ def rig_curves(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None
         proj = hidden[1].double().numpy() @ fold.tongue_w + fold.tongue_b
         tongue[lo:hi] = np.clip(_tongue_from_projection(model.tongue_m2r, proj), 0, 1)
         clock.lap("mesh2rig")
-    face = lip_seal.seal_lips(face, seal)
+    face = seal_lips(face, seal)
     clock.lap("phones")
     return RigCurves(face, tongue, seal)

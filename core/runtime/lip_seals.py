@@ -10,7 +10,7 @@ the ground truth's /p b m/ press), a jaw opened wider than mouthClose can cancel
 the channels that part the lips (lower lip down, upper lip up, funnel) are taken out. Smile, stretch
 and the rest stay the cVAE's. The frame either side gets half a seal so the lips do not snap shut.
 
-Two recognizers (`RECOGNIZERS`): "phones", the phone search above, for any language; and "english_words"
+Two Lip Seals choices (`LIP_SEALS`): "phones", the phone search above, for any language; and "english_words"
 for English dialogue: the words Whisper tiny.en hears (`english_words.py`), force-aligned for their phones
 by pocketsphinx and then sealed as a transcript is (below). On English it seals more /p b m/ at the right
 time and fewer elsewhere, but it costs several times the phone search's CPU time, and on speech in other
@@ -53,7 +53,7 @@ OPEN_MARGIN = 1        # frames next to a seal that a transcript's other phones 
 PARTING = [FACE_CHANNELS.index(c) for c in ("mouthLowerDownLeft", "mouthLowerDownRight", "mouthUpperUpLeft",
                                             "mouthUpperUpRight", "mouthFunnel")]  # they open the lips whatever the jaw
 
-RECOGNIZERS = ("phones", "english_words")
+LIP_SEALS = ("phones", "english_words")  # the Lip Seals choice: UI, CLI, curve files, ledger
 Segment = tuple[str, int, int]  # phone, first and last recognizer frame (inclusive)
 _LOCK = threading.Lock()        # the cached decoder, used by one caller at a time
 
@@ -132,30 +132,30 @@ def _frames_inside(segments: list[Segment], n_frames: int, keep) -> np.ndarray:
     return out
 
 
-def sealed(face: np.ndarray, samples: np.ndarray, recognizer: str = "phones",
+def sealed(face: np.ndarray, samples: np.ndarray, lip_seals: str = "phones",
            transcript: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The generated face rig values of `samples` with their seals, and the seal weights (kept so a
     style's rig correction can be followed by the same seals)."""
-    weights = seal_weights(samples, len(face), recognizer, transcript)
+    weights = seal_weights(samples, len(face), lip_seals, transcript)
     return seal_lips(face, weights), weights
 
 
-def seal_weights(samples: np.ndarray, n_frames: int, recognizer: str = "phones",
+def seal_weights(samples: np.ndarray, n_frames: int, lip_seals: str = "phones",
                  transcript: str | None = None) -> np.ndarray:
     """(n_frames,) how far to seal each frame: 1 inside a /p b m/, EDGE_SEAL next to one, else 0; with a
     transcript or heard English words, -1 on the frames aligned to other speech phones, more than
     OPEN_MARGIN from a seal."""
-    if recognizer not in RECOGNIZERS:
-        raise ValueError(f"unknown recognizer {recognizer!r}: use one of {', '.join(RECOGNIZERS)}")
+    if lip_seals not in LIP_SEALS:
+        raise ValueError(f"unknown lip seals {lip_seals!r}: use one of {', '.join(LIP_SEALS)}")
     if transcript:
         segments = _segments(align_transcript(samples, transcript))
     else:
-        segments = recognize(samples) if recognizer == "phones" else recognize_words(samples)
+        segments = recognize(samples) if lip_seals == "phones" else recognize_words(samples)
     inside = bilabial_frames(segments, n_frames)
     weights = inside.astype(np.float32)
     edges = np.maximum(np.r_[weights[1:], 0.0], np.r_[0.0, weights[:-1]]) * EDGE_SEAL
     weights = np.maximum(weights, edges)
-    if transcript or recognizer == "english_words":
+    if transcript or lip_seals == "english_words":
         near = np.convolve(inside, np.ones(2 * OPEN_MARGIN + 1), "same") > 0
         other_speech = _frames_inside(segments, n_frames, lambda p: p not in BILABIAL_PHONES and not is_silence(p))
         weights[other_speech & ~near] = -1.0

@@ -6,7 +6,10 @@ from typing import Callable
 
 
 def format_seconds(s: float) -> str:
-    s = max(0, int(s))
+    """h:mm:ss, or "?" for a time not known yet (inf or nan)."""
+    if s != s or s == float("inf"):
+        return "?"
+    s = max(0, int(round(s)))
     return f"{s // 3600:d}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
@@ -26,6 +29,6 @@ class Progress:
         left = (self.total - done) / rate if rate > 0 else float("inf")
         filled = int(20 * done / max(self.total, 1))
         extra = " ".join(f"{k} {v:.4g}" for k, v in (values or {}).items())
-        eta = format_seconds(left) if left != float("inf") else "?"
+        eta = format_seconds(left)
         self.log(f"{self.name} [{'#' * filled}{'.' * (20 - filled)}] {done}/{self.total} "
                  f"{rate:.1f}/s left {eta} {extra}")

@@ -19,7 +19,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .inference import decode_offsets, speech_inputs
+from .inference import RigCurves, decode_offsets, generate, speech_inputs
+from .lip_seals import seal_lips
 from .models import CVAE, GOLD
 
 MAX_INTENSITY = 2.0
@@ -241,6 +242,39 @@ def fit_rig_correction(generated: Sequence[np.ndarray], target: Sequence[np.ndar
     return RigCorrection(gain.astype(np.float32), bias.astype(np.float32))
 
 
+@dataclass
+class CorrectionFit:
+    """A style's rig correction and what it changed: rig-space MSE of the generations with z, before and after."""
+
+    correction: RigCorrection
+    mse_before: float
+    mse_after: float
+
+    def summary(self, channels: Sequence[str]) -> str:
+        big = np.argsort(-np.abs(self.correction.bias) - np.abs(self.correction.gain - 1))[:3]
+        shown = ", ".join(f"{channels[i]} x{self.correction.gain[i]:.2f}{self.correction.bias[i]:+.2f}" for i in big)
+        return f"rig-space MSE with z {self.mse_before:.4f} -> {self.mse_after:.4f} with the rig correction ({shown})"
+
+
+def fit_style_correction(model, z: np.ndarray, clips: Sequence[tuple[np.ndarray, int, np.ndarray]],
+                         fit: np.ndarray | None = None) -> CorrectionFit:
+    """The rig correction fitted after z (Optimize Style, the bundled presets), for what z cannot express.
+
+    `clips` are (16 kHz audio, first frame, target face rig values (n, P)) at the model's FPS; each distinct
+    audio array is generated once with z; `fit` masks the channels to fit (`fit_rig_correction`)."""
+    faces: dict[int, np.ndarray] = {}
+    gen, target = [], []
+    for samples, first, values in clips:
+        if id(samples) not in faces:
+            faces[id(samples)] = generate(model, samples, z).face
+        gen.append(faces[id(samples)][first:first + len(values)])
+        target.append(values)
+    corr = fit_rig_correction(gen, target, fit)
+    before = float(np.mean([((g - t) ** 2).mean() for g, t in zip(gen, target)]))
+    after = float(np.mean([((corr.apply(g) - t) ** 2).mean() for g, t in zip(gen, target)]))
+    return CorrectionFit(corr, before, after)
+
+
 def blend_corrections(c1: RigCorrection | None, c2: RigCorrection | None, blend: float, n: int) -> RigCorrection:
     """Linear mix of two corrections (None = identity), like the latents."""
     a = c1 or RigCorrection.identity(n)
@@ -267,6 +301,21 @@ def style_latent(z1: Sequence[float], z2: Sequence[float] | None = None, blend: 
     if t >= 1.0:
         return b.copy()
     return ((1.0 - t) * a + t * b).astype(np.float32)
+
+
+@dataclass
+class StyleChoice:
+    z: np.ndarray
+    intensity: float
+    label: str
+    correction: RigCorrection | None = None
+
+    def face_output(self, curves: RigCurves) -> np.ndarray:
+        """The generated face rig values as this style delivers them (before intensity): its rig
+        correction, then the lip seals again, which a correction of the jaw or mouthClose would undo."""
+        if self.correction is None:
+            return curves.face
+        return seal_lips(self.correction.apply(curves.face), curves.seal)
 
 
 def apply_intensity(values: np.ndarray, intensity: float) -> np.ndarray:

@@ -1,7 +1,7 @@
 """A dialogue line's English text -> the words of pocketsphinx's dictionary -> their phones, force-aligned.
 
 Game dialogue comes with its script, so the lip seals can follow the text instead of a recognizer's guess
-(`lip_seal.seal_weights`). Numbers written in digits are spelled out; any other word the dictionary lacks
+(`lip_seals.seal_weights`). Numbers written in digits are spelled out; any other word the dictionary lacks
 (a made-up name) is refused with the word named, because the aligner has no pronunciation for it.
 bpy-free.
 """

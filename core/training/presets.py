@@ -96,18 +96,6 @@ def clips_of(utts: list[Utterance], model: Voice2FaceModel, cfg: PresetSettings,
     return clips, spans
 
 
-def fit_correction(model: Voice2FaceModel, samples: dict[str, np.ndarray], spans: list, z: np.ndarray
-                   ) -> latent.RigCorrection:
-    """Rig correction from the generations with z (of the audio in `samples`, by uid) to the clips' targets."""
-    gen, target, faces = [], [], {}
-    for u, t0, n in spans:
-        if u.uid not in faces:
-            faces[u.uid] = generate(model, samples[u.uid], z).face
-        gen.append(faces[u.uid][t0:t0 + n])
-        target.append(u.face_rig[t0:t0 + n])
-    return latent.fit_rig_correction(gen, target)
-
-
 def split_voices(index: dict) -> tuple[list[str], list[str]]:
     """Held-out neutral voices: every other one gives references, the rest are kept for the check."""
     voices = list(index["split"].get("val_neutral", []))
@@ -132,7 +120,8 @@ def make_presets(model: Voice2FaceModel, corpus: Path, index: dict, kinds: list[
         res = latent.optimize_latent(model.face, clips, steps=cfg.steps, lr=cfg.lr)
         secs = time.perf_counter() - t0
         model.presets[kind] = res.z
-        model.preset_corrections[kind] = fit_correction(model, samples, spans, res.z)
+        clips = [(samples[u.uid], t0, u.face_rig[t0:t0 + n]) for u, t0, n in spans]
+        model.preset_corrections[kind] = latent.fit_style_correction(model, res.z, clips).correction
         n = sum(len(c.target) for c in clips)
         log(f"preset {kind}: {len(clips)} clips of {', '.join(ref_voices)}, {n / 30:.1f} s; "
             f"MSE {res.mse_zero:.4f} (z=0) -> {res.mse_after:.4f} in {secs:.1f} s")

@@ -1,18 +1,15 @@
 """core/lip_seal: recognized P, B and M become the frames inside them, and those frames' lips meet."""
-import importlib
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-from voice2face.core.runtime import whisper_words as english_words, lip_seals as lip_seal
-from voice2face.core.training import metrics
+from voice2face.bench import eval_sets
 from voice2face.core.head.channels import FACE_CHANNELS
+from voice2face.core.runtime import lip_seals as lip_seal
+from voice2face.core.runtime import whisper_words as english_words
 from voice2face.core.runtime.transcript import align_transcript
+from voice2face.core.training import metrics
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-eval_sets = importlib.import_module("eval_sets")
 needs_goforward = pytest.mark.skipif(not (eval_sets.PS_DATA / "goforward.raw").is_file(),
                                      reason="pocketsphinx-testdata missing")
 
@@ -165,7 +162,7 @@ def test_generation_seals_with_the_chosen_recognizer(tiny_model):
     from voice2face.core.runtime.inference import generate
 
     samples = eval_sets.read_clip(eval_sets.PS_DATA / "goforward.raw")
-    curves = generate(tiny_model, samples, recognizer="english_words")
+    curves = generate(tiny_model, samples, lip_seals="english_words")
     assert np.array_equal(curves.seal, lip_seal.seal_weights(samples, len(curves.face), "english_words"))
     assert (metrics.lip_gap(curves.face)[curves.seal == 1] < metrics.CLOSED_GAP_M).all()
 

@@ -1,0 +1,1 @@
+"""Command-line tools: demo, batch, previews, presets, packaging (run with .venv/bin/python or Blender)."""
