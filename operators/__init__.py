@@ -1,4 +1,13 @@
-"""bpy operators: thin execute() methods that call core and write to Blender."""
+"""bpy operators: thin execute() methods that gather Blender input, call one core use case, key, report.
+
+The operators live in generate.py (Generate Lip Sync), template_head.py (Add Template Head), style.py
+(style references and presets) and dependencies.py (Install Dependencies). The other modules here are not
+operators but the Blender side of the core's data, kept here because they need bpy and core/ must not:
+lipsync.py (one strip -> keys: the operator's body), keying.py (Actions, slots, bulk F-Curves),
+targets.py (which shape keys and bones receive which channel), sound.py (a strip's audio and frame
+times), blender_head.py (the template head built from core/head data), style_refs.py (reference clips
+read from Actions), settings.py (the scene's properties), batch.py (the batch's .blend side).
+"""
 import bpy
 
 from . import dependencies, generate, settings, style, template_head

@@ -7,7 +7,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from . import features
 from .lip_seals import seal_lips, seal_weights, sealed
@@ -168,38 +167,6 @@ def folded_heads(model: Voice2FaceModel) -> FoldedHeads:
     return folded
 
 
-def _tongue_from_projection(m2r: TongueMesh2Rig, proj: np.ndarray) -> np.ndarray:
-    """Tongue Mesh2Rig after its projection (the polynomial and the clip), as TongueMesh2Rig.__call__."""
-    from .tongue_mesh2rig import DEGREE, _poly_features
-    return np.clip(_poly_features(proj, DEGREE) @ m2r.coef, m2r.lo, m2r.hi).astype(np.float32)
-
-
-def _conditioned_layers(ts, cond: torch.Tensor, length: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """The decoder time stack with its constant condition folded into per-position biases.
-
-    Each layer convolves [x; cond replicated along time]; with one (z, q) per clip the cond
-    channels' contribution is a fixed (C_out, L_out) map (it differs at the edges, where the
-    convolution pads with zeros), so the layer becomes conv(x, W_x) + bias map: 64 instead of
-    82 input channels and no concatenation.
-    """
-    cd = ts.cond_dim
-    layers = []
-    for conv in ts.convs:
-        w_c = conv.weight[:, conv.weight.shape[1] - cd:]
-        bias = F.conv1d(cond.reshape(1, cd, 1).expand(1, cd, length), w_c, conv.bias, stride=2, padding=1)
-        layers.append((conv.weight[:, :conv.weight.shape[1] - cd].contiguous(), bias))
-        length = bias.shape[2]
-    return layers
-
-
-def _time_stack(layers: list[tuple[torch.Tensor, torch.Tensor]], windows: torch.Tensor) -> torch.Tensor:
-    """TimeStack.forward with `_conditioned_layers`: (B, bins, C) -> (B, time_channels)."""
-    x = windows.transpose(1, 2)
-    for w, bias in layers:
-        x = F.leaky_relu(F.conv1d(x, w, None, stride=2, padding=1) + bias, 0.2)
-    return x[:, :, 0]
-
-
 def _bin_range(windows: torch.Tensor) -> tuple[int, int]:
     return int(windows[0, 0]), int(windows[-1, -1]) + 1
 
@@ -240,8 +207,8 @@ def rig_curves(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None
     fold = folded_heads(model)
     face_cond = model.face.condition(torch.as_tensor(_face_z(model, z)).reshape(1, -1), torch.tensor([GOLD]))
     tongue_cond = model.tongue.condition(torch.zeros(1, model.tongue.cfg.z_dim), torch.tensor([GOLD]))
-    face_layers = _conditioned_layers(model.face.dec_time, face_cond, model.face.cfg.window_bins)
-    tongue_layers = _conditioned_layers(model.tongue.dec_time, tongue_cond, model.tongue.cfg.window_bins)
+    face_layers = model.face.dec_time.folded(face_cond, model.face.cfg.window_bins)
+    tongue_layers = model.tongue.dec_time.folded(tongue_cond, model.tongue.cfg.window_bins)
     k = model.face.cfg.context
     n_frames = windows.shape[0] - (k - 1)
     face = np.empty((n_frames, model.face_m2r.n_channels), np.float32)
@@ -255,15 +222,13 @@ def rig_curves(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None
         b0, b1 = _bin_range(win)
         local = win - b0
         part = feats[b0:b1]
-        hidden = []
-        for cvae, layers in ((model.face, face_layers), (model.tongue, tongue_layers)):
-            codes = _time_stack(layers, cvae.freq(part)[local])
-            hidden.append(cvae.dec_hidden_features(codes.unfold(0, k, 1).transpose(1, 2)))
+        h_face = model.face.decode_hidden_folded(part, local, face_layers)
+        h_tongue = model.tongue.decode_hidden_folded(part, local, tongue_layers)
         clock.lap("network")
-        h_face = torch.addmm(fold.face_b, hidden[0], fold.face_w.T)
-        face[lo:hi] = model.face_m2r.rest(h_face).clamp(0, 1).numpy()
-        proj = hidden[1].double().numpy() @ fold.tongue_w + fold.tongue_b
-        tongue[lo:hi] = np.clip(_tongue_from_projection(model.tongue_m2r, proj), 0, 1)
+        h_first = torch.addmm(fold.face_b, h_face, fold.face_w.T)  # Mesh2Rig's first layer, folded
+        face[lo:hi] = model.face_m2r.from_first_layer(h_first).clamp(0, 1).numpy()
+        proj = h_tongue.double().numpy() @ fold.tongue_w + fold.tongue_b
+        tongue[lo:hi] = np.clip(model.tongue_m2r.from_projection(proj), 0, 1)
         clock.lap("mesh2rig")
     face = seal_lips(face, seal)
     clock.lap("phones")

@@ -89,6 +89,32 @@ class TimeStack(nn.Module):
             x = torch.nn.functional.leaky_relu(conv(x), 0.2)
         return x[:, :, 0]
 
+    def folded(self, cond: torch.Tensor, length: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The layers with one constant condition (z, q) folded into per-position biases.
+
+        Each layer convolves [x; cond replicated along time]; with one condition per clip the cond
+        channels' contribution is a fixed (C_out, L_out) map (it differs at the edges, where the
+        convolution pads with zeros), so the layer becomes conv(x, W_x) + bias map: fewer input channels
+        and no concatenation. `forward_folded` runs them."""
+        cd = self.cond_dim
+        layers = []
+        for conv in self.convs:
+            w_c = conv.weight[:, conv.weight.shape[1] - cd:]
+            bias = torch.nn.functional.conv1d(cond.reshape(1, cd, 1).expand(1, cd, length), w_c, conv.bias,
+                                              stride=2, padding=1)
+            layers.append((conv.weight[:, :conv.weight.shape[1] - cd].contiguous(), bias))
+            length = bias.shape[2]
+        return layers
+
+    @staticmethod
+    def forward_folded(layers: list[tuple[torch.Tensor, torch.Tensor]], windows: torch.Tensor) -> torch.Tensor:
+        """`forward` with the layers of `folded`: (B, bins, C) -> (B, time_channels)."""
+        x = windows.transpose(1, 2)
+        for w, bias in layers:
+            x = torch.nn.functional.leaky_relu(torch.nn.functional.conv1d(x, w, None, stride=2, padding=1) + bias,
+                                               0.2)
+        return x[:, :, 0]
+
 
 class CVAE(nn.Module):
     """Speech-conditioned VAE over mesh offsets (paper Fig. 2)."""
@@ -134,6 +160,15 @@ class CVAE(nn.Module):
         """The decoder up to (not including) its output layer, so inference can fold that layer."""
         return self.dec_hidden(self.dec_lstm(codes)[0][:, -1])
 
+    def decode_hidden_folded(self, bins: torch.Tensor, windows: torch.Tensor,
+                             layers: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+        """The fast path's decoder: hidden features (rows - context + 1, fc_hidden) of consecutive frames from
+        per-bin features (n_bins, n_features), the bin indices of their windows (rows, window_bins) and the
+        time stack folded with the clip's condition (`TimeStack.folded`). The frequency stack runs once per
+        bin, the time stack once per window, the LSTM over the codes of frames t-2..t."""
+        codes = self.dec_time.forward_folded(layers, self.freq(bins)[windows])
+        return self.dec_hidden_features(codes.unfold(0, self.cfg.context, 1).transpose(1, 2))
+
     def condition(self, z: torch.Tensor, quality: torch.Tensor) -> torch.Tensor:
         q = torch.nn.functional.one_hot(quality, self.cfg.n_quality).to(z.dtype)
         return torch.cat([z, q], 1)
@@ -161,6 +196,10 @@ class FaceMesh2Rig(nn.Module):
 
     def forward(self, offsets: torch.Tensor) -> torch.Tensor:
         return self.rest(self.first(offsets))
+
+    def from_first_layer(self, h: torch.Tensor) -> torch.Tensor:
+        """Rig values from the first layer's output (the fast path folds that layer into the decoder's)."""
+        return self.rest(h)
 
     def config(self) -> dict:
         return {"in_dim": self.in_dim, "n_channels": self.n_channels, "hidden": self.hidden}

@@ -64,7 +64,11 @@ class TongueMesh2Rig:
         return cls(*(np.float64(np.float32(a)) for a in (mean, components, coef, rig.min(0), rig.max(0))))
 
     def __call__(self, offsets: np.ndarray) -> np.ndarray:
-        proj = (offsets.astype(np.float64) - self.mean) @ self.components.T
+        return self.from_projection((offsets.astype(np.float64) - self.mean) @ self.components.T)
+
+    def from_projection(self, proj: np.ndarray) -> np.ndarray:
+        """The rig values of tongue offsets already projected on `components` (the fast path folds the
+        projection into the decoder's output layer)."""
         return np.clip(_poly_features(proj, DEGREE) @ self.coef, self.lo, self.hi).astype(np.float32)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
