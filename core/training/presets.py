@@ -120,8 +120,8 @@ def make_presets(model: Voice2FaceModel, corpus: Path, index: dict, kinds: list[
         res = latent.optimize_latent(model.face, clips, steps=cfg.steps, lr=cfg.lr)
         secs = time.perf_counter() - t0
         model.presets[kind] = res.z
-        clips = [(samples[u.uid], t0, u.face_rig[t0:t0 + n]) for u, t0, n in spans]
-        model.preset_corrections[kind] = latent.fit_style_correction(model, res.z, clips).correction
+        targets = [(samples[u.uid], first, u.face_rig[first:first + n]) for u, first, n in spans]
+        model.preset_corrections[kind] = latent.fit_style_correction(model, res.z, targets).correction
         n = sum(len(c.target) for c in clips)
         log(f"preset {kind}: {len(clips)} clips of {', '.join(ref_voices)}, {n / 30:.1f} s; "
             f"MSE {res.mse_zero:.4f} (z=0) -> {res.mse_after:.4f} in {secs:.1f} s")
