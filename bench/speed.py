@@ -135,12 +135,13 @@ class Keyer:
         self.bpy, self.scene = bpy, bpy.context.scene
         self.scene.render.fps, self.scene.render.fps_base = 30, 1.0
         head, tongue, rig = blender_head.build_template_head(bpy.context)
-        self.chans, _ = targets.resolve_targets(targets.Character(head, tongue, rig))
+        self.plan = targets.plan_keys(targets.Character(head, tongue, rig))
+        self.chans = self.plan.channel_targets()
         targets.use_euler_jaw(self.chans)
 
     def bulk(self, line_id: str, doc: dict) -> None:
         from voice2face.operators import batch as bpy_batch
-        bpy_batch.key_curves(line_id, doc, self.chans, self.scene)
+        bpy_batch.key_curves(line_id, doc, self.plan, self.scene)
 
     def per_key(self, line_id: str, doc: dict) -> None:
         """keyframe_insert for every channel at every frame (what a first implementation does)."""
@@ -247,10 +248,10 @@ c = inference.generate(m, x, m.presets.get("neutral"))
 from voice2face.operators import blender_head, targets, batch as bb
 bpy.ops.wm.read_factory_settings(use_empty=True)
 head, tongue, rig = blender_head.build_template_head(bpy.context)
-chans, _ = targets.resolve_targets(targets.Character(head, tongue, rig))
+plan = targets.plan_keys(targets.Character(head, tongue, rig))
 bb.key_curves("first", {"audio": {"seconds": len(x) / 16000}, "fps": 30,
               "values": np.concatenate([c.face, c.tongue], 1),
-              "channels": list(channels.FACE_CHANNELS + channels.TONGUE_CHANNELS)}, chans, bpy.context.scene)
+              "channels": list(channels.FACE_CHANNELS + channels.TONGUE_CHANNELS)}, plan, bpy.context.scene)
 t_line = time.perf_counter()
 print(json.dumps({"import_bpy": t_bpy - t0, "register": t_reg - t_bpy, "model_load": t_model - t_reg,
                   "first_line": t_line - t_model}))

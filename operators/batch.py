@@ -14,7 +14,7 @@ from typing import Callable
 import bpy
 import numpy as np
 
-from ..core.head import channels
+from ..core.runtime import name_map
 from ..core.runtime.batch import Line, Problem, read_curves
 from ..core.runtime.retime import curves_at_times
 from . import keying, sound, targets
@@ -32,16 +32,19 @@ def open_scene(scene_path: str | Path | None) -> bpy.types.Scene:
 
 
 def _face_channel_count(obj: bpy.types.Object) -> int:
+    """How many controls of a naming convention (ARKit, _L/_R, visemes...) the mesh's keys have."""
     keys = obj.data.shape_keys if obj.type == "MESH" else None
-    return 0 if keys is None else sum(n in keys.key_blocks for n in channels.FACE_CHANNELS)
+    return 0 if keys is None else len({r.control for r in name_map.detect(keys.key_blocks.keys())[1]})
 
 
 def default_head(scene, log: Callable[[str], None] = print) -> bpy.types.Object:
-    """The panel's head, else the mesh with the most face shape keys, else a new template head."""
+    """The panel's head, else the mesh with the most face controls (the largest of those: an avatar's
+    teeth and eyes carry the head's keys too), else a new template head."""
     settings = getattr(scene, "voice2face", None)
     if settings is not None and settings.head is not None:
         return settings.head
-    heads = sorted((o for o in scene.objects if _face_channel_count(o)), key=lambda o: (-_face_channel_count(o), o.name))
+    heads = sorted((o for o in scene.objects if _face_channel_count(o)),
+                   key=lambda o: (-_face_channel_count(o), -len(o.data.vertices), o.name))
     if heads:
         return heads[0]
     head, _, _ = build_template_head(bpy.context)
@@ -65,15 +68,18 @@ def character(scene, name: str, log: Callable[[str], None] = print) -> targets.C
     return targets.Character(head, tongue or targets.find_tongue(head, rig), rig)
 
 
-def key_curves(line_id: str, doc: dict, chans: list[keying.ChannelTarget], scene) -> bpy.types.Action:
-    """Key a curve document onto the resolved targets: one Action 'V2F_<line>' with a fake user,
-    starting at the scene's first frame, at the scene's frame rate."""
+def key_curves(line_id: str, doc: dict, plan: targets.KeyPlan, scene) -> bpy.types.Action:
+    """Key a curve document onto the character's planned targets (its name map, meshes in sync):
+    one Action 'V2F_<line>' with a fake user, starting at the scene's first frame, at the scene's
+    frame rate."""
     fps = sound.scene_fps(scene)
     n = max(1, math.ceil(doc["audio"]["seconds"] * fps))
     values = curves_at_times(np.asarray(doc["values"], np.float32), np.arange(n) / fps, float(doc["fps"]))
     by_name = dict(zip(doc["channels"], values.T))
     frames = scene.frame_start + np.arange(n, dtype=np.float64)
-    action, _ = keying.key_line(line_id, [c for c in chans if c.channel in by_name], frames, by_name, fake_user=True)
+    values = plan.values(by_name)
+    action, _ = keying.key_line(line_id, [t for t in plan.targets if t.channel in values], frames, values,
+                                fake_user=True, owner=plan.character.head.name)
     return action
 
 
@@ -82,20 +88,17 @@ def build_blend(items: list[tuple[Line, Path]], out_blend: Path, scene_path: str
     """Key every (line, curve file) into the scene and save it as `out_blend`; problems per line."""
     scene = open_scene(scene_path)
     problems: list[Problem] = []
-    resolved: dict[str, tuple[list[keying.ChannelTarget], list[str]] | Exception] = {}
+    resolved: dict[str, targets.KeyPlan | Exception] = {}
     for line, curve_path in items:
         name = line.target or default_target
         if name not in resolved:
             try:
                 ch = character(scene, name, log)
-                chans, missing = targets.resolve_targets(ch)
-                if not chans:
-                    raise LookupError(f"'{ch.head.name}' has none of the model's channels (ARKit shape keys "
-                                      f"such as {', '.join(channels.FACE_CHANNELS[:3])} or a 'jaw' bone)")
-                targets.use_euler_jaw(chans)
-                if missing:
-                    log(f"'{ch.head.name}' lacks {len(missing)} channels: {', '.join(missing)}")
-                resolved[name] = (chans, missing)
+                plan = targets.plan_keys(ch)
+                targets.use_euler_jaw(plan.targets)
+                for text in plan.report_lines():
+                    log(text)
+                resolved[name] = plan
             except LookupError as e:
                 resolved[name] = e
         r = resolved[name]
@@ -103,7 +106,7 @@ def build_blend(items: list[tuple[Line, Path]], out_blend: Path, scene_path: str
             problems.append(Problem(line.id, line.source or str(line.audio), str(r)))
             continue
         try:
-            key_curves(line.id, read_curves(curve_path), r[0], scene)
+            key_curves(line.id, read_curves(curve_path), r, scene)
         except (ValueError, KeyError) as e:
             problems.append(Problem(line.id, str(curve_path), f"cannot key the curve file: {e}"))
     out_blend.parent.mkdir(parents=True, exist_ok=True)

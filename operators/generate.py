@@ -31,5 +31,7 @@ class VOICE2FACE_OT_generate_lipsync(bpy.types.Operator):
         except (LookupError, AudioError, BundleError, TranscriptError, RecognizerError) as err:
             self.report({"ERROR"}, str(err))
             return {"CANCELLED"}
-        self.report({"INFO"}, result.summary())
+        for line in result.details():  # the full list goes to the Info log; the status bar shows the summary
+            self.report({"INFO"}, line)
+        self.report({"WARNING"} if result.muted else {"INFO"}, result.summary())
         return {"FINISHED"}

@@ -24,6 +24,7 @@ class ChannelTarget:
     index: int = 0
     scale: float = 1.0
     group: str = "Voice2Face"
+    bone: str = ""  # the pose bone keyed, for bone targets (its rotation mode must be Euler)
 
 
 def line_action_name(line: str) -> str:
@@ -35,17 +36,34 @@ def find_line_action(line: str) -> bpy.types.Action | None:
     return act if act is not None and act.get(OWNER_PROP) == line else None
 
 
-def key_line(line: str, targets: list[ChannelTarget], frames: np.ndarray,
-             values: dict[str, np.ndarray], fake_user: bool = False) -> tuple[bpy.types.Action, list[str]]:
-    """Key `values[channel]` at `frames` on every target in a new Action for `line`.
+def _other_users(act: bpy.types.Action, idbs: list[bpy.types.ID]) -> int:
+    """Users of `act` besides its fake user and the active-Action slots of `idbs` (other heads, NLA strips)."""
+    mine = sum(1 for idb in idbs if idb.animation_data is not None and idb.animation_data.action == act)
+    return act.users - int(act.use_fake_user) - mine
 
-    A previous Action of this add-on for the same line is replaced; an Action the user had
-    assigned is kept (given a fake user so it survives saving) and its name returned.
+
+def key_line(line: str, targets: list[ChannelTarget], frames: np.ndarray, values: dict[str, np.ndarray],
+             fake_user: bool = False, owner: str = "") -> tuple[bpy.types.Action, list[str]]:
+    """Key `values[t.channel] * t.scale` at `frames` on every target, in a new Action for `line`.
+
+    Several targets may share a channel: a head's teeth and beard are keyed in sync with it, in
+    the same Action. This add-on's previous Action for the line (by name, or assigned to these
+    targets) is replaced, but only where nothing else uses it: an Action that also animates
+    another head keyed from the same strip (or sits in an NLA strip) is kept, and the new one is
+    named `V2F_<line>_<owner>`. An Action the user had assigned is kept, given a fake user so that
+    it survives saving, and its name returned.
     """
-    old = find_line_action(line)
-    if old is not None:
-        bpy.data.actions.remove(old)
-    act = bpy.data.actions.new(line_action_name(line))
+    idbs = list({t.idb.as_pointer(): t.idb for t in targets}.values())
+    candidates = {a.as_pointer(): a for a in [find_line_action(line)] + [
+        idb.animation_data.action for idb in idbs if idb.animation_data is not None]
+        if a is not None and a.get(OWNER_PROP) == line}
+    for act in candidates.values():
+        if _other_users(act, idbs) <= 0:
+            bpy.data.actions.remove(act)
+    name = line_action_name(line)
+    if name in bpy.data.actions and owner:
+        name = f"{name}_{owner}"
+    act = bpy.data.actions.new(name)
     act[OWNER_PROP] = line
     act.use_fake_user = fake_user
     kept: list[str] = []

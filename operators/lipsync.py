@@ -10,7 +10,6 @@ from dataclasses import dataclass
 
 import bpy
 
-from ..core.head import channels
 from ..core.runtime.lines import LINE_CHANNELS, line_curves
 from ..core.runtime.retime import curves_at_times
 from ..weights_io.bundle import BUNDLED, cached_bundle
@@ -27,12 +26,21 @@ class LipSyncResult:
     kept: list[str]
     seconds: float
     style: str = ""
+    plan: targets.KeyPlan | None = None
+    muted: str = ""  # the strip's name when it is muted: keyed all the same, and said
+
+    def details(self) -> list[str]:
+        """The full report: every channel keyed, mapped or missing, and where (for the Info log)."""
+        return self.plan.report_lines() if self.plan is not None else []
 
     def summary(self) -> str:
-        msg = (f"Keyed {self.n_frames} frames x {self.n_channels} channels into '{self.action.name}' "
+        head = f" of '{self.plan.character.head.name}'" if self.plan is not None else ""
+        msg = (f"Keyed {self.n_frames} frames x {self.n_channels} channels{head} into '{self.action.name}' "
                f"in {self.seconds:.2f} s" + (f", style {self.style}" if self.style else ""))
         if self.missing:
-            msg += f"; the character lacks {len(self.missing)} channels ({', '.join(self.missing[:4])}…)"
+            msg += f"; {len(self.missing)} channels missing (listed in the Info log)"
+        if self.muted:
+            msg += f"; strip '{self.muted}' is muted (keyed all the same: unmute it to hear the line)"
         if self.kept:
             msg += f"; kept previous action(s) {', '.join(self.kept)} with a fake user"
         return msg
@@ -60,10 +68,7 @@ def generate_for_strip(context, strip_name: str = "") -> LipSyncResult:
     scene, settings = context.scene, context.scene.voice2face
     strip = sound_strip(scene, strip_name)
     character = targets.character_from(settings, context)
-    chans, missing = targets.resolve_targets(character)
-    if not chans:
-        raise LookupError(f"'{character.head.name}' has none of the model's channels: add ARKit-named shape "
-                          f"keys (e.g. {', '.join(channels.FACE_CHANNELS[:3])}) or a 'jaw' bone")
+    plan = targets.plan_keys(character)
     samples = sound.strip_samples(strip)
     model = cached_bundle(settings.bundle_dir or BUNDLED)
     style = scene_style(settings, model)
@@ -71,9 +76,10 @@ def generate_for_strip(context, strip_name: str = "") -> LipSyncResult:
     curves = line_curves(model, samples, style, settings.lip_seals.lower(), transcript)
     frames, times = sound.strip_frames(strip, scene)
     by_name = dict(zip(LINE_CHANNELS, curves_at_times(curves, times).T))
-    targets.use_euler_jaw(chans)
-    action, kept = keying.key_line(strip.name, chans, frames, by_name)
-    return LipSyncResult(action, len(frames), len(chans), missing, kept, time.perf_counter() - t0, style.label)
+    targets.use_euler_jaw(plan.targets)
+    action, kept = keying.key_line(strip.name, plan.targets, frames, plan.values(by_name), owner=character.head.name)
+    return LipSyncResult(action, len(frames), plan.n_channels, plan.missing, kept, time.perf_counter() - t0,
+                         style.label, plan, strip.name if strip.mute else "")
 
 
 def scene_style(settings, model):
