@@ -10,18 +10,19 @@ read from Actions), settings.py (the scene's properties), batch.py (the batch's 
 """
 import bpy
 
-from . import dependencies, generate, settings, style, template_head
+from . import dependencies, generate, name_map, settings, style, template_head
 
 CLASSES = (
     generate.VOICE2FACE_OT_generate_lipsync,
     template_head.VOICE2FACE_OT_add_template_head,
     dependencies.VOICE2FACE_OT_install_dependencies,
-) + style.CLASSES
+) + style.CLASSES + name_map.CLASSES
 
 
 def register() -> None:
     dependencies.add_site_packages()
     settings.register()
+    name_map.register_properties()
     for cls in CLASSES:
         bpy.utils.register_class(cls)
 
@@ -29,4 +30,5 @@ def register() -> None:
 def unregister() -> None:
     for cls in reversed(CLASSES):
         bpy.utils.unregister_class(cls)
+    name_map.unregister_properties()
     settings.unregister()

@@ -85,6 +85,50 @@ class VOICE2FACE_PT_style(bpy.types.Panel):
             layout.label(text=s.scene_presets[s.active_preset].info, icon="INFO")
 
 
+class VOICE2FACE_UL_name_map(bpy.types.UIList):
+    """The head's Name Map rows: model channel, the control it drives (searched in the head's keys), gain."""
+
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index):
+        row = layout.row(align=True)
+        row.label(text=item.channel, icon="SHAPEKEY_DATA" if item.control else "BLANK1")
+        keys = data.data.shape_keys if data.type == "MESH" else None
+        if keys is not None:
+            row.prop_search(item, "control", keys, "key_blocks", text="")
+        else:
+            row.prop(item, "control", text="")
+        row.prop(item, "gain", text="")
+
+
+class VOICE2FACE_PT_name_map(bpy.types.Panel):
+    bl_idname = "VOICE2FACE_PT_name_map"
+    bl_label = "Name Map"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Voice2Face"
+    bl_parent_id = "VOICE2FACE_PT_main"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        layout = self.layout
+        head = context.scene.voice2face.head or context.active_object
+        if head is None or head.type != "MESH":
+            layout.label(text="Select the head mesh", icon="INFO")
+            return
+        if not len(head.voice2face_map):
+            from ..core.runtime import name_map  # cheap: names only (Generate also looks at teeth, tongue, bones)
+            keys = head.data.shape_keys
+            conv, rows = name_map.detect(keys.key_blocks.keys() if keys else [])
+            text = (f"Empty: Generate uses {conv.label.split(' (')[0]}" if rows
+                    else "Empty, and no naming convention found on the head's keys")
+            layout.label(text=text, icon="INFO")
+        row = layout.row()
+        row.template_list("VOICE2FACE_UL_name_map", "", head, "voice2face_map", head, "voice2face_map_index", rows=5)
+        col = row.column(align=True)
+        col.operator("voice2face.add_name_map_row", text="", icon="ADD")
+        col.operator("voice2face.remove_name_map_row", text="", icon="REMOVE")
+        layout.operator("voice2face.fill_name_map", icon="FILE_REFRESH")
+
+
 class VOICE2FACE_UL_references(bpy.types.UIList):
     """Reference clips for Optimize Style: a checkbox, the Action, its audio, the range."""
 
