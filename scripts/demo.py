@@ -1,13 +1,15 @@
 """Demo: the template head speaks the bundled sample line.
 
     ./dev demo [--out out/demo] [--fps 24] [--presets neutral,smiling] [--lip-seals ENGLISH_WORDS] [--transcript]
+               [--gltf avatar.glb --head Wolf3D_Head]
     blender --background --python scripts/demo.py -- [--out out/demo] [--fps 24]
 
 Builds a scene with the template head, adds samples/sample_line.wav as a sound strip, runs
 Generate Lip Sync (with --transcript, the line's text in the strip's Transcript field), saves a
 .blend, and writes a contact sheet and a curve plot. With --presets A,B it also renders the
 same line in two style presets side by side (contact_sheet_presets.png: each picked frame in A,
-then in B).
+then in B). With --gltf FILE --head OBJECT it animates that head of an imported glTF character
+instead of the template head. contact_sheet_profile.png shows a few of the frames from the side.
 """
 from __future__ import annotations
 
@@ -44,7 +46,11 @@ def main(argv: list[str]) -> int:
                     help="the sidebar's Lip Seals: PHONES (Any Language, the default) or ENGLISH_WORDS (English)")
     ap.add_argument("--transcript", action="store_true",
                     help="type the sample line's text into the strip's Transcript field before generating")
+    ap.add_argument("--gltf", type=Path, help="a glTF character (.glb/.gltf) to animate instead of the template head")
+    ap.add_argument("--head", default="", help="with --gltf: the name of its head mesh object")
     args = ap.parse_args(argv)
+    if bool(args.gltf) != bool(args.head):
+        ap.error("--gltf and --head go together, e.g. --gltf avatar.glb --head Wolf3D_Head")
     compare = [p for p in args.presets.split(",") if p]
     if compare and len(compare) != 2:
         ap.error("--presets takes two preset names, e.g. --presets neutral,smiling")
@@ -58,8 +64,16 @@ def main(argv: list[str]) -> int:
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
     scene.render.fps, scene.render.fps_base = args.fps, 1.0
-    bpy.ops.voice2face.add_template_head()
-    head = bpy.context.view_layer.objects.active
+    if args.gltf:
+        bpy.ops.import_scene.gltf(filepath=str(args.gltf))
+        head = bpy.data.objects.get(args.head)
+        if head is None or head.type != "MESH":
+            raise SystemExit(f"{args.gltf} has no mesh object '{args.head}': "
+                             f"{', '.join(o.name for o in bpy.data.objects if o.type == 'MESH')}")
+        scene.voice2face.head = head
+    else:
+        bpy.ops.voice2face.add_template_head()
+        head = bpy.context.view_layer.objects.active
     se = scene.sequence_editor_create()
     start = 1
     strip = se.strips.new_sound("sample_line", str(SAMPLE), 1, start)
@@ -89,10 +103,16 @@ def main(argv: list[str]) -> int:
     sheet = preview.contact_sheet(images, [f"f{f} /{p}/" for f, p in picks],
                                   f'"{text}" ({args.fps} fps; /p b m/ in red)', args.out / "contact_sheet.png")
     print(f"contact sheet: {sheet}")
+    preview.setup_camera(scene, head, "PROFILE")
+    side = picks[::max(1, len(picks) // 8)][:8]
+    sheet = preview.contact_sheet(preview.render_frames(scene, [f for f, _ in side]), [f"f{f} /{p}/" for f, p in side],
+                                  f'"{text}" from the side', args.out / "contact_sheet_profile.png")
+    print(f"profile sheet: {sheet}")
+    preview.setup_camera(scene, head, "FRONT")
     if compare:
         print(f"presets side by side: {side_by_side(scene, head, strip, compare, picks, text, args, keying, targets)}")
     missing = [c for c in channels.FACE_CHANNELS if c not in curves]
-    return 1 if missing else 0
+    return 1 if missing and not args.gltf else 0
 
 
 def side_by_side(scene, head, strip, names, picks, text, args, keying, targets) -> Path:

@@ -20,30 +20,78 @@ PLOTTED = ("jawOpen", "mouthClose", "mouthPressLeft", "mouthFunnel", "mouthPucke
            "tongueTipUp", "tongueBackUp")
 
 
-def setup_camera(scene, head: bpy.types.Object) -> None:
-    """An orthographic close-up facing the mouth (the head looks toward -Y): nose tip to chin."""
-    corners = np.array([head.matrix_world @ v.co for v in head.data.vertices])
-    lo, hi = corners.min(0), corners.max(0)
-    group = head.vertex_groups.get("lip_upper_center")
-    if group is not None:
-        lips = np.array([head.matrix_world @ v.co for v in head.data.vertices
-                         if any(g.group == group.index for g in v.groups)])
-        centre = lips.mean(0)
-    else:
-        centre = np.array([0.0, lo[1], lo[2] + 0.3 * (hi[2] - lo[2])])
-    cam_data = bpy.data.cameras.new("V2F_PreviewCam")
+def mouth_landmark(head: bpy.types.Object) -> tuple[np.ndarray, float]:
+    """(centre, width) of the head's mouth in world space, from its landmarks.
+
+    The centre is the mean of vertex groups `lip_upper_center`/`lip_lower_center` where the head
+    has them, else found from the head's own lip shape keys (through its name map, so `_L/_R`
+    names and visemes count) and, without those, from its geometry (core.runtime.landmarks).
+    """
+    from voice2face.core.runtime import landmarks  # the caller has imported the add-on as `voice2face`
+    from voice2face.operators import targets
+    mw = np.array(head.matrix_world)
+    n = len(head.data.vertices)
+    basis = np.empty(3 * n, np.float32)
+    head.data.vertices.foreach_get("co", basis)
+    basis = basis.reshape(n, 3)
+    deltas = []
+    keys = head.data.shape_keys
+    if keys is not None:
+        try:
+            plan = targets.plan_keys(targets.Character(head, None, None), check_library=False)
+            lips = {r.control for r in plan.rows if r.channel in landmarks.LIP_CHANNELS}
+        except LookupError:
+            lips = set()
+        for kb in keys.key_blocks:
+            if kb.name in lips:
+                co = np.empty(3 * n, np.float32)
+                kb.data.foreach_get("co", co)
+                ref = np.empty(3 * n, np.float32)
+                kb.relative_key.data.foreach_get("co", ref)
+                deltas.append((co - ref).reshape(n, 3))
+    world = basis @ mw[:3, :3].T + mw[:3, 3]
+    try:
+        centre, width = landmarks.mouth_from_deltas(world, [d @ mw[:3, :3].T for d in deltas])
+    except ValueError:
+        centre, width = landmarks.mouth_from_geometry(world)
+    groups = [head.vertex_groups.get(g) for g in ("lip_upper_center", "lip_lower_center")]
+    if all(g is not None for g in groups):
+        index = {g.index for g in groups}
+        lips = [i for i, v in enumerate(head.data.vertices) if any(e.group in index for e in v.groups)]
+        if lips:
+            centre = world[lips].mean(0)
+    return centre, width
+
+
+def setup_camera(scene, head: bpy.types.Object, view: str = "FRONT", distance: float = 1.0) -> bpy.types.Object:
+    """An orthographic close-up centred on the mouth (the head looks toward -Y, Blender's front):
+    FRONT looks at it from -Y, PROFILE from the head's left (+X). The frame is 2.2 mouth widths (as the lip shapes
+    reach them), about nose to chin. Textured materials (an imported avatar's) show their textures."""
+    centre, width = mouth_landmark(head)
+    cam_data = bpy.data.cameras.new(f"V2F_PreviewCam_{view.lower()}")
     cam_data.type = "ORTHO"
-    cam_data.ortho_scale = 0.45 * (hi[2] - lo[2])
-    cam = bpy.data.objects.new("V2F_PreviewCam", cam_data)
+    cam_data.ortho_scale = 2.2 * width
+    cam_data.clip_start, cam_data.clip_end = 0.01, 2 * distance + 1.0
+    cam = bpy.data.objects.new(cam_data.name, cam_data)
     scene.collection.objects.link(cam)
-    cam.location = (centre[0], lo[1] - 0.5, centre[2] + 0.02 * (hi[2] - lo[2]))
-    cam.rotation_euler = (np.pi / 2, 0.0, 0.0)
+    if view == "FRONT":
+        cam.location = tuple(centre + np.array([0.0, -distance, 0.0]))
+        cam.rotation_euler = (np.pi / 2, 0.0, 0.0)
+    elif view == "PROFILE":
+        cam.location = tuple(centre + np.array([distance, 0.0, 0.0]))
+        cam.rotation_euler = (np.pi / 2, 0.0, np.pi / 2)
+    else:
+        raise ValueError(f"view is FRONT or PROFILE, not {view!r}")
     scene.camera = cam
     scene.render.engine = "BLENDER_WORKBENCH"
     scene.display.shading.light = "STUDIO"
-    scene.display.shading.color_type = "MATERIAL"
+    textured = any(n.type == "TEX_IMAGE" and n.image is not None for slot in head.material_slots
+                   if slot.material is not None and slot.material.node_tree is not None
+                   for n in slot.material.node_tree.nodes)
+    scene.display.shading.color_type = "TEXTURE" if textured else "MATERIAL"
     scene.render.resolution_x = scene.render.resolution_y = 256
     scene.render.film_transparent = False
+    return cam
 
 
 def render_frames(scene, frames: list[int]) -> list[np.ndarray]:
