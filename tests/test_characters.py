@@ -40,12 +40,13 @@ def scene():
 def expected():
     """Model channel -> the values Generate keys at scene frames 1.. for the sample line (strip at frame 1)."""
     from voice2face.core.runtime.audio import load_audio
-    from voice2face.core.runtime.inference import generate as model_generate
+    from voice2face.core.runtime.lines import LINE_CHANNELS, line_curves
     from voice2face.core.runtime.retime import curves_at_times
     from voice2face.weights_io.bundle import cached_bundle
+    from voice2face.weights_io.presets import choose_style
     model = cached_bundle()
-    curves = model_generate(model, load_audio(SAMPLE), model.presets["neutral"])
-    values = np.concatenate([curves.face, curves.tongue], 1)
+    values = line_curves(model, load_audio(SAMPLE), choose_style(model, "neutral"))
+    assert LINE_CHANNELS == name_map.CHANNELS
 
     def at(frames):
         return dict(zip(name_map.CHANNELS, curves_at_times(values, (np.asarray(frames) - 1) / FPS).T))
