@@ -210,6 +210,7 @@ def test_two_heads_from_one_strip_keep_both_animations_and_the_report_names_the_
 
     act_a = gen(*a)
     act_b = gen(*b)
+    assert act_a.name != act_b.name  # the second head's Action is its own
     assert f"of '{b[0].name}' into '{act_b.name}'" in capfd.readouterr().out
     act_a2 = gen(*a)  # regenerate the first: the second head's animation stays
     for (head, tongue, rig), act in ((a, act_a2), (b, act_b)):
