@@ -142,6 +142,17 @@ def _read_bytes_with_aud(data: bytes, source: str, max_seconds: float, cause: Ex
         os.remove(tmp)
 
 
+def resample(mono: np.ndarray, rate: int) -> np.ndarray:
+    """float32 mono at `rate` -> SAMPLE_RATE with libsoxr's high quality filter, ceil(n * ratio) samples.
+
+    This is librosa.resample(res_type="soxr_hq") without importing librosa (seconds of numba and scipy
+    start-up in a fresh Blender): the same soxr call and the same length fix."""
+    import soxr  # small; only needed for audio not at 16 kHz
+    out = soxr.resample(mono, rate, SAMPLE_RATE, quality="soxr_hq").astype(np.float32, copy=False)
+    n = int(np.ceil(len(mono) * SAMPLE_RATE / rate))
+    return out[:n] if len(out) >= n else np.pad(out, (0, n - len(out)))
+
+
 def _normalize(samples: np.ndarray, rate: int, source: str, max_seconds: float) -> np.ndarray:
     """Mono (mean of channels), validated, 16 kHz, DC removed, clipped."""
     mono = samples.astype(np.float32, copy=False)
@@ -151,8 +162,6 @@ def _normalize(samples: np.ndarray, rate: int, source: str, max_seconds: float) 
         raise AudioError(f"'{source}' has shape {samples.shape}; expected (samples,) or (samples, channels).")
     validate(mono, source, rate, max_seconds)
     if rate != SAMPLE_RATE:
-        import librosa  # only needed here; keeps importing this module cheap
-
-        mono = librosa.resample(mono, orig_sr=rate, target_sr=SAMPLE_RATE, res_type="soxr_hq")
+        mono = resample(mono, rate)
     mono = mono - mono.mean()
     return np.clip(mono, -1.0, 1.0, out=mono).astype(np.float32, copy=False)  # in place: hour-long lines

@@ -8,6 +8,12 @@ centred on frame t's bin, and the model reads the CONTEXT windows of frames t-2,
 signal is padded with silence so all of them exist even for frame 0.
 
 Input samples are what `core.audio` returns: float32 mono at SAMPLE_RATE.
+
+The STFT, the mel filterbank (Slaney mel scale, librosa's default) and the MFCC's orthonormal DCT-II
+are written here in numpy, equal to librosa 0.11's to float32 rounding (tests/test_extension.py compares
+them on speech and noise). Why not librosa: importing it pulls scipy.signal, scipy.stats and numba, which
+compiles its ufuncs at import: 5-8 s before the first line in a fresh Blender, and ~110 MB of wheels
+(librosa, numba, llvmlite, scipy, ...) in the extension zip, for five small functions.
 """
 from __future__ import annotations
 
@@ -16,7 +22,6 @@ from dataclasses import dataclass
 from functools import lru_cache
 from typing import Sequence
 
-import librosa
 import numpy as np
 
 from .audio import SAMPLE_RATE
@@ -41,18 +46,60 @@ MIN_STD = 1e-4
 _HALF = WINDOW_BINS // 2
 
 
+def _hz_to_mel(hz: np.ndarray) -> np.ndarray:
+    """Slaney's mel scale (Auditory Toolbox): linear below 1 kHz, logarithmic above."""
+    hz = np.asarray(hz, np.float64)
+    f_sp, min_log_hz, logstep = 200.0 / 3, 1000.0, math.log(6.4) / 27.0
+    mel = hz / f_sp
+    log = hz >= min_log_hz
+    return np.where(log, min_log_hz / f_sp + np.log(np.maximum(hz, min_log_hz) / min_log_hz) / logstep, mel)
+
+
+def _mel_to_hz(mel: np.ndarray) -> np.ndarray:
+    mel = np.asarray(mel, np.float64)
+    f_sp, min_log_hz, logstep = 200.0 / 3, 1000.0, math.log(6.4) / 27.0
+    min_log_mel = min_log_hz / f_sp
+    return np.where(mel >= min_log_mel, min_log_hz * np.exp(logstep * (mel - min_log_mel)), f_sp * mel)
+
+
 @lru_cache(maxsize=1)
 def _filterbank() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mel triangles (peak 1), the FFT bin frequencies in Hz and each band's own centroid in Hz."""
-    bands = librosa.filters.mel(sr=SAMPLE_RATE, n_fft=N_FFT, n_mels=N_MELS, norm=None).astype(np.float64)
-    freqs = librosa.fft_frequencies(sr=SAMPLE_RATE, n_fft=N_FFT)
+    """Mel triangles (peak 1), the FFT bin frequencies in Hz and each band's own centroid in Hz.
+
+    librosa.filters.mel(sr, n_fft, n_mels, norm=None): triangles between N_MELS + 2 Slaney-mel-spaced
+    edges from 0 Hz to Nyquist, built in float32 as librosa builds them."""
+    freqs = np.fft.rfftfreq(N_FFT, 1.0 / SAMPLE_RATE)
+    edges = _mel_to_hz(np.linspace(_hz_to_mel(0.0), _hz_to_mel(SAMPLE_RATE / 2.0), N_MELS + 2))
+    ramps = np.subtract.outer(edges, freqs)
+    fdiff = np.diff(edges)
+    bands = np.zeros((N_MELS, len(freqs)), np.float32)
+    for i in range(N_MELS):
+        bands[i] = np.maximum(0, np.minimum(-ramps[i] / fdiff[i], ramps[i + 2] / fdiff[i + 1]))
+    bands = bands.astype(np.float64)
     centres = bands @ freqs / bands.sum(axis=1)
     return bands, freqs, centres
 
 
 @lru_cache(maxsize=1)
+def _window() -> np.ndarray:
+    """The periodic Hann window of WIN samples, centred in N_FFT (librosa's stft window)."""
+    hann = 0.5 - 0.5 * np.cos(2.0 * np.pi * np.arange(WIN) / WIN)
+    left = (N_FFT - WIN) // 2
+    return np.pad(hann, (left, N_FFT - WIN - left))
+
+
+@lru_cache(maxsize=1)
 def _window_energy() -> float:
-    return float(np.sum(librosa.filters.get_window("hann", WIN, fftbins=True) ** 2))
+    return float(np.sum(_window() ** 2))
+
+
+@lru_cache(maxsize=1)
+def _dct_matrix() -> np.ndarray:
+    """(N_MFCC, N_MELS) orthonormal DCT-II rows: the MFCCs of a log-mel column (scipy's dct, norm='ortho')."""
+    n, k = np.arange(N_MELS), np.arange(N_MFCC)[:, None]
+    m = np.cos(np.pi * k * (2 * n + 1) / (2 * N_MELS)) * math.sqrt(2.0 / N_MELS)
+    m[0] /= math.sqrt(2.0)
+    return m
 
 
 BIN_CHUNK = 8192  # bins (65 s) analysed at once: bounds the STFT's memory on hour-long audio, same result
@@ -71,7 +118,8 @@ def _power_spectrum(samples: np.ndarray, first_centre: int, n_bins: int) -> np.n
     seg = np.zeros(hi - lo, np.float32)
     if b > a:
         seg[a - lo:b - lo] = samples[a:b]
-    spec = librosa.stft(seg, n_fft=N_FFT, hop_length=HOP, win_length=WIN, window="hann", center=False)
+    frames = np.lib.stride_tricks.sliding_window_view(seg, N_FFT)[::HOP]  # (n_bins, N_FFT), no copy
+    spec = np.fft.rfft(frames * _window(), axis=1).astype(np.complex64).T  # librosa's complex64 STFT
     return (np.abs(spec) ** 2).astype(np.float64) / _window_energy()
 
 
@@ -79,7 +127,7 @@ def _features_of_power(power: np.ndarray) -> np.ndarray:
     bands, freqs, centres = _filterbank()
     band_power = bands @ power
     log_mel = 10.0 * np.log10(np.maximum(band_power, POWER_FLOOR))
-    mfcc = librosa.feature.mfcc(S=log_mel, n_mfcc=N_MFCC)
+    mfcc = _dct_matrix() @ log_mel
     # The floor term pulls a band with no energy to its own centre instead of dividing 0 by 0.
     weighted = bands @ (freqs[:, None] * power) + POWER_FLOOR * centres[:, None]
     ssc_khz = weighted / (band_power + POWER_FLOOR) / 1000.0
