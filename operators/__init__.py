@@ -1,8 +1,8 @@
 """bpy operators: thin execute() methods that gather Blender input, call one core use case, key, report.
 
 The operators live in generate.py (Generate Lip Sync), template_head.py (Add Template Head), style.py
-(style references and presets) and dependencies.py (Install Dependencies). The other modules here are not
-operators but the Blender side of the core's data, kept here because they need bpy and core/ must not:
+(style references and presets), generate_all.py (Generate All) and export_live_link.py (File > Export >
+Live Link Face CSV). The other modules here are not operators but the Blender side of the core's data, kept here because they need bpy and core/ must not:
 lipsync.py (one strip -> keys: the operator's body), keying.py (Actions, slots, bulk F-Curves),
 targets.py (which shape keys and bones receive which channel), sound.py (a strip's audio and frame
 times), blender_head.py (the template head built from core/head data), style_refs.py (reference clips
@@ -10,23 +10,25 @@ read from Actions), settings.py (the scene's properties), batch.py (the batch's 
 """
 import bpy
 
-from . import dependencies, generate, settings, style, template_head
+from . import export_live_link, generate, generate_all, settings, style, template_head
 
 CLASSES = (
     generate.VOICE2FACE_OT_generate_lipsync,
     template_head.VOICE2FACE_OT_add_template_head,
-    dependencies.VOICE2FACE_OT_install_dependencies,
+    generate_all.VOICE2FACE_OT_generate_all,
+    export_live_link.VOICE2FACE_OT_export_live_link,
 ) + style.CLASSES
 
 
 def register() -> None:
-    dependencies.add_site_packages()
     settings.register()
     for cls in CLASSES:
         bpy.utils.register_class(cls)
+    bpy.types.TOPBAR_MT_file_export.append(export_live_link.menu_entry)
 
 
 def unregister() -> None:
+    bpy.types.TOPBAR_MT_file_export.remove(export_live_link.menu_entry)
     for cls in reversed(CLASSES):
         bpy.utils.unregister_class(cls)
     settings.unregister()

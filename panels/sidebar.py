@@ -14,11 +14,10 @@ class VOICE2FACE_PT_main(bpy.types.Panel):
     def draw(self, context):
         layout = self.layout
         settings = context.scene.voice2face
-        from ..operators.dependencies import missing_packages
+        from .preferences import missing_advice, missing_packages
         missing = missing_packages()
         if missing:
-            layout.label(text=f"Missing: {', '.join(missing)}", icon="ERROR")
-            layout.operator("voice2face.install_dependencies")
+            layout.label(text=missing_advice(missing), icon="ERROR")
             return
         col = layout.column(align=True)
         col.prop(settings, "bundle_dir")
@@ -139,3 +138,27 @@ class VOICE2FACE_PT_references(bpy.types.Panel):
             layout.progress(factor=s.optimize_progress, text=f"Optimizing… {100 * s.optimize_progress:.0f}% (Esc cancels)")
         else:
             layout.operator("voice2face.optimize_style", icon="SHADERFX")
+
+
+# ---------------------------------------------------------------------------------- Generate All (ext)
+class VOICE2FACE_PT_generate_all(bpy.types.Panel):
+    """A running generation's progress; Generate All's strip choice and placement."""
+
+    bl_idname = "VOICE2FACE_PT_generate_all"
+    bl_label = "Generate All"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Voice2Face"
+    bl_parent_id = "VOICE2FACE_PT_main"
+
+    def draw(self, context):
+        layout = self.layout
+        gen = context.scene.voice2face.generation
+        if gen.progress >= 0:
+            layout.progress(factor=gen.progress, text=f"{gen.status} {100 * gen.progress:.0f}% (Esc to stop)")
+        col = layout.column(align=True)
+        col.prop(gen, "channels")
+        col.prop(gen, "name_pattern")
+        layout.prop(gen, "placement", expand=True)
+        layout.prop(gen, "skip_done")
+        layout.operator("voice2face.generate_all", icon="SEQ_STRIP_DUPLICATE")

@@ -143,8 +143,8 @@ def main(argv: list[str]) -> int:
         import torch
     except ImportError as e:
         print(f"error: {e}. Voice2Face needs torch, librosa, soundfile, safetensors and pocketsphinx in this Python "
-              "(in Blender: enable the installed extension and use Install Dependencies in its preferences, "
-              "or put them on PYTHONPATH)", file=sys.stderr)
+              "(in Blender: install the Voice2Face extension zip for this platform, which bundles them; "
+              "elsewhere: pip install -r requirements.txt or put them on PYTHONPATH)", file=sys.stderr)
         return 2
     torch.set_num_threads(args.threads)
     from voice2face.core.runtime import batch

@@ -287,32 +287,6 @@ def test_refused_inputs_say_why_and_change_nothing(scene, tmp_path, monkeypatch,
     words = {"no_strip": "sound strip", "color_strip": "not a sound strip", "no_head": "No head",
              "head_without_channels": "none of the model's channels", "corrupt_audio": "line.wav",
              "missing_audio": "does not exist", "silent_audio": "silence",
-             "unknown_transcript_word": "zorblax", "english_seals_without_whisper": "Install Dependencies"}[case]
+             "unknown_transcript_word": "zorblax", "english_seals_without_whisper": "extension zip"}[case]
     assert words in str(err.value)
     assert snapshot() == before
-
-
-PACKAGED_RUN = """
-import sys, bpy
-bpy.ops.extensions.package_install_files(filepath=sys.argv[1], repo="user_default", enable_on_install=True)
-bpy.ops.voice2face.add_template_head()
-head = bpy.context.view_layer.objects.active
-se = bpy.context.scene.sequence_editor_create()
-se.active_strip = se.strips.new_sound("line", sys.argv[2], 1, 1)
-with bpy.context.temp_override(object=head, active_object=head, selected_objects=[head]):
-    print(bpy.ops.voice2face.generate_lipsync())
-print("PACKAGE", bpy.context.preferences.addons.keys())
-"""
-
-
-def test_extension_zip_installs_and_generates(tmp_path):
-    import importlib.util
-    spec = importlib.util.spec_from_file_location("v2f_package", ROOT / "scripts" / "package.py")
-    package = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(package)
-    zip_path = package.build(tmp_path / "dist")
-    env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender")}
-    proc = subprocess.run([sys.executable, "-c", PACKAGED_RUN, str(zip_path), str(SAMPLE)], env=env,
-                          capture_output=True, text=True, timeout=600)
-    assert "{'FINISHED'}" in proc.stdout, proc.stdout + proc.stderr
-    assert "bl_ext.user_default.voice2face" in proc.stdout

@@ -146,7 +146,7 @@ def test_without_whisper_installed_english_seals_say_what_to_install(monkeypatch
     monkeypatch.setitem(sys.modules, "faster_whisper", None)  # import faster_whisper now raises ImportError
     english_words._model.cache_clear()
     try:
-        with pytest.raises(english_words.RecognizerError, match="faster-whisper.*Install Dependencies.*Any Language"):
+        with pytest.raises(english_words.RecognizerError, match="faster-whisper.*extension zip.*Any Language"):
             lip_seal.seal_weights(np.zeros(16000, np.float32), 30, "english_words")
     finally:
         english_words._model.cache_clear()
