@@ -1,8 +1,91 @@
-"""Operator: Generate Lip Sync on a sound strip."""
+"""Operator: Generate Lip Sync on a sound strip.
+
+`execute` (headless, scripts, tests) runs the line synchronously and prints each stage with its CPU
+time. From the UI, a line longer than MODAL_MIN_SECONDS runs modally: the scene is read and checked
+first (`lipsync.gather`), the bpy-free `lipsync.compute` runs on a worker thread, and a timer shows
+its progress in the status bar and the panel; Esc (or right click) cancels with the scene untouched
+(nothing is keyed before the end). Modal handlers never fire headless, so `invoke` falls back to
+`execute` there, as Optimize Style does.
+"""
 from __future__ import annotations
+
+import math
+import threading
+import time
 
 import bpy
 from bpy.props import StringProperty
+
+MODAL_MIN_SECONDS = 3.0  # shorter lines finish before a progress bar would be seen
+
+_ERRORS: tuple = ()
+
+
+def errors() -> tuple:
+    """The exceptions that mean 'bad input, say why' (their modules load torch: imported on first use)."""
+    global _ERRORS
+    if not _ERRORS:
+        from ..core.runtime.audio import AudioError
+        from ..core.runtime.transcript import TranscriptError
+        from ..core.runtime.whisper_words import RecognizerError
+        from ..weights_io.bundle import BundleError
+        _ERRORS = (LookupError, AudioError, BundleError, TranscriptError, RecognizerError)
+    return _ERRORS
+
+
+def log(msg: str) -> None:
+    print(f"Voice2Face: {msg}", flush=True)
+
+
+class StageClock(dict):
+    """The `timings` dict that `line_curves` fills (CPU s per stage), counting its updates as progress.
+
+    rig_curves laps "features" and "phones" once, "network" and "mesh2rig" once per frame chunk, and
+    "phones" again for the seal: `expected` updates in all. Progress is a share of those, capped
+    below 1 until the result is in."""
+
+    def __init__(self, n_frames: int, on_stage=None):
+        super().__init__()
+        from ..core.runtime.inference import FRAME_CHUNK
+        self.expected = 3 + 2 * max(1, math.ceil(n_frames / FRAME_CHUNK))
+        self.updates = 0
+        self.stage = "reading"
+        self.on_stage = on_stage
+
+    def __setitem__(self, stage, seconds):
+        super().__setitem__(stage, seconds)
+        self.updates += 1
+        self.stage = stage
+        if self.on_stage is not None:
+            self.on_stage(stage, seconds)
+
+    @property
+    def fraction(self) -> float:
+        return min(0.99, self.updates / self.expected)
+
+    def split(self) -> str:
+        return ", ".join(f"{k} {v:.2f}" for k, v in self.items())
+
+
+class LineWorker:
+    """`lipsync.compute(job)` on a daemon thread; the result or the exception is kept for the UI thread."""
+
+    def __init__(self, job, clock: StageClock):
+        from .lipsync import compute
+        self.job, self.clock, self.curves, self.error = job, clock, None, None
+        self.cancelled = False
+        self.thread = threading.Thread(target=self._run, args=(compute,), daemon=True, name="voice2face-line")
+        self.thread.start()
+
+    def _run(self, compute) -> None:
+        try:
+            self.curves = compute(self.job, self.clock)
+        except BaseException as err:  # handed to the UI thread, which reports it
+            self.error = err
+
+    @property
+    def done(self) -> bool:
+        return not self.thread.is_alive()
 
 
 class VOICE2FACE_OT_generate_lipsync(bpy.types.Operator):
@@ -14,22 +97,108 @@ class VOICE2FACE_OT_generate_lipsync(bpy.types.Operator):
 
     strip: StringProperty(name="Strip", default="", description="Sound strip to animate; empty = the active strip")
 
+    _timer = None
+    _worker = None
+
     @classmethod
     def poll(cls, context):
         return context.scene is not None and hasattr(context.scene, "voice2face")
 
+    # synchronous path ----------------------------------------------------------------------------
     def execute(self, context):
-        from ..core.runtime.audio import (
-            AudioError,  # torch-dependent modules load on first use, not at register
-        )
-        from ..core.runtime.transcript import TranscriptError
-        from ..core.runtime.whisper_words import RecognizerError
-        from ..weights_io.bundle import BundleError
-        from .lipsync import generate_for_strip
+        from .lipsync import gather
+        t0 = time.perf_counter()
         try:
-            result = generate_for_strip(context, self.strip)
-        except (LookupError, AudioError, BundleError, TranscriptError, RecognizerError) as err:
+            job = gather(context, self.strip)
+        except errors() as err:
             self.report({"ERROR"}, str(err))
+            return {"CANCELLED"}
+        return self._run_sync(job, t0)
+
+    def _run_sync(self, job, t0: float):
+        from .lipsync import compute, key
+        log(f"'{job.strip_name}': {len(job.samples) / 16000:.1f} s of audio read in {time.perf_counter() - t0:.2f} s")
+        clock = StageClock(len(job.frames), lambda stage, s: log(f"  {stage} done ({s:.2f} CPU s)"))
+        try:
+            curves = compute(job, clock)
+        except errors() as err:
+            self.report({"ERROR"}, str(err))
+            return {"CANCELLED"}
+        result = key(job, curves, time.perf_counter() - t0)
+        log(f"  CPU s per stage: {clock.split()}")
+        self.report({"INFO"}, result.summary())
+        return {"FINISHED"}
+
+    # modal path (UI only) ------------------------------------------------------------------------
+    def invoke(self, context, event):
+        if bpy.app.background or context.window is None:
+            return self.execute(context)
+        from .lipsync import gather
+        self._t0 = time.perf_counter()
+        try:
+            job = gather(context, self.strip)
+        except errors() as err:
+            self.report({"ERROR"}, str(err))
+            return {"CANCELLED"}
+        if len(job.samples) / 16000 < MODAL_MIN_SECONDS:
+            return self._run_sync(job, self._t0)
+        self._worker = LineWorker(job, StageClock(len(job.frames)))
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.1, window=context.window)
+        wm.modal_handler_add(self)
+        wm.progress_begin(0, 100)
+        self._show(context, 0.0, "reading")
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        if event.type in {"ESC", "RIGHTMOUSE"}:
+            self._worker.cancelled = True  # the thread finishes on its own; its result is dropped
+            self._end_modal(context)
+            self.report({"WARNING"}, f"Generate Lip Sync cancelled on '{self._worker.job.strip_name}'; "
+                                     "nothing was keyed")
+            return {"CANCELLED"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        w = self._worker
+        if not w.done:
+            self._show(context, w.clock.fraction, w.clock.stage)
+            return {"RUNNING_MODAL"}
+        self._end_modal(context)
+        if w.error is not None:
+            if isinstance(w.error, errors()):
+                self.report({"ERROR"}, str(w.error))
+                return {"CANCELLED"}
+            raise w.error
+        from .lipsync import key
+        try:
+            result = key(w.job, w.curves, time.perf_counter() - self._t0)
+        except ReferenceError:
+            self.report({"ERROR"}, "The character was deleted while its line was generated; nothing was keyed")
             return {"CANCELLED"}
         self.report({"INFO"}, result.summary())
         return {"FINISHED"}
+
+    def _show(self, context, fraction: float, stage: str) -> None:
+        gen = context.scene.voice2face.generation
+        gen.progress, gen.status = fraction, f"'{self._worker.job.strip_name}': {stage}"
+        context.window_manager.progress_update(int(100 * fraction))
+        context.workspace.status_text_set(
+            f"Generate Lip Sync: '{self._worker.job.strip_name}' {stage}, {100 * fraction:.0f}% (Esc to cancel)")
+        for area in context.screen.areas:
+            if area.type == "VIEW_3D":
+                area.tag_redraw()
+
+    def _end_modal(self, context) -> None:
+        wm = context.window_manager
+        if self._timer is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+        wm.progress_end()
+        context.workspace.status_text_set(None)
+        gen = context.scene.voice2face.generation
+        gen.progress, gen.status = -1.0, ""
+
+    def cancel(self, context):
+        if self._worker is not None:
+            self._worker.cancelled = True
+        self._end_modal(context)

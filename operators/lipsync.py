@@ -1,7 +1,9 @@
 """Generate lip sync for one sound strip: the bpy glue between a strip, the model and the keys.
 
 Everything that can fail (strip, head, channels, audio, model) is checked before the scene is
-touched, so a refused input leaves the scene as it was.
+touched, so a refused input leaves the scene as it was. Three steps, so that the modal operator can
+run the middle one off Blender's UI thread: `gather` (reads the scene, checks), `compute` (bpy-free:
+the core use case `line_curves`), `key` (writes the Action). `generate_for_strip` runs them in order.
 """
 from __future__ import annotations
 
@@ -9,6 +11,7 @@ import time
 from dataclasses import dataclass
 
 import bpy
+import numpy as np
 
 from ..core.head import channels
 from ..core.runtime.lines import LINE_CHANNELS, line_curves
@@ -55,8 +58,25 @@ def sound_strip(scene, name: str = ""):
     return strip
 
 
-def generate_for_strip(context, strip_name: str = "") -> LipSyncResult:
-    t0 = time.perf_counter()
+@dataclass
+class LineJob:
+    """One strip's line, gathered from the scene and checked: all `compute` and `key` need."""
+
+    strip_name: str
+    chans: list[keying.ChannelTarget]
+    missing: list[str]
+    samples: np.ndarray
+    model: object
+    style: object
+    lip_seals: str
+    transcript: str | None
+    frames: np.ndarray
+    times: np.ndarray
+
+
+def gather(context, strip_name: str = "") -> LineJob:
+    """Read and check the strip, the character and the model; raises (LookupError, AudioError, ...) with
+    what to do, before anything in the scene changes."""
     scene, settings = context.scene, context.scene.voice2face
     strip = sound_strip(scene, strip_name)
     character = targets.character_from(settings, context)
@@ -68,12 +88,28 @@ def generate_for_strip(context, strip_name: str = "") -> LipSyncResult:
     model = cached_bundle(settings.bundle_dir or BUNDLED)
     style = scene_style(settings, model)
     transcript = strip.voice2face_transcript.strip() or None
-    curves = line_curves(model, samples, style, settings.lip_seals.lower(), transcript)
     frames, times = sound.strip_frames(strip, scene)
-    by_name = dict(zip(LINE_CHANNELS, curves_at_times(curves, times).T))
-    targets.use_euler_jaw(chans)
-    action, kept = keying.key_line(strip.name, chans, frames, by_name)
-    return LipSyncResult(action, len(frames), len(chans), missing, kept, time.perf_counter() - t0, style.label)
+    return LineJob(strip.name, chans, missing, samples, model, style, settings.lip_seals.lower(), transcript,
+                   frames, times)
+
+
+def compute(job: LineJob, timings: dict | None = None) -> np.ndarray:
+    """The line's rig curves at the model's rate (bpy-free: safe off the UI thread)."""
+    return line_curves(job.model, job.samples, job.style, job.lip_seals, job.transcript, timings)
+
+
+def key(job: LineJob, curves: np.ndarray, seconds: float) -> LipSyncResult:
+    """Retime the curves to the strip's frames and key them into the line's Action."""
+    by_name = dict(zip(LINE_CHANNELS, curves_at_times(curves, job.times).T))
+    targets.use_euler_jaw(job.chans)
+    action, kept = keying.key_line(job.strip_name, job.chans, job.frames, by_name)
+    return LipSyncResult(action, len(job.frames), len(job.chans), job.missing, kept, seconds, job.style.label)
+
+
+def generate_for_strip(context, strip_name: str = "") -> LipSyncResult:
+    t0 = time.perf_counter()
+    job = gather(context, strip_name)
+    return key(job, compute(job), time.perf_counter() - t0)
 
 
 def scene_style(settings, model):

@@ -163,9 +163,35 @@ class VOICE2FACE_PG_settings(bpy.types.PropertyGroup):
                             description="Mesh whose shape keys receive the tongue channels")
     rig: PointerProperty(name="Armature", type=bpy.types.Object, poll=lambda self, o: o.type == "ARMATURE",
                          description="Armature with the 'jaw' bone; empty = found from the head's Armature modifier")
+    generation: PointerProperty(type=VOICE2FACE_PG_generation)  # defined below (Generate All)
 
 
-CLASSES = (VOICE2FACE_PG_float, VOICE2FACE_PG_style_preset, VOICE2FACE_PG_reference, VOICE2FACE_PG_settings)
+# ---------------------------------------------------------------------------------- Generate / Generate All
+class VOICE2FACE_PG_generation(bpy.types.PropertyGroup):
+    """A running generation's progress, and which strips Generate All animates and how it places them."""
+
+    progress: FloatProperty(name="Progress", default=-1.0, min=-1.0, max=1.0, options={"SKIP_SAVE"},
+                            description="Progress of a running Generate Lip Sync / Generate All (-1 = none)")
+    status: StringProperty(name="Status", default="", options={"SKIP_SAVE"})
+    channels: StringProperty(
+        name="Channels", default="",
+        description="Sequencer channels holding this character's dialogue, e.g. '2' or '2, 4-5'; empty = any channel")
+    name_pattern: StringProperty(
+        name="Name Pattern", default="",
+        description="Only sound strips whose name matches this pattern (* and ? wildcards, e.g. 'anna_*'); "
+                    "empty = any name")
+    placement: EnumProperty(
+        name="Placement", default="NLA",
+        items=[("NLA", "NLA Strips", "One Action per sound strip, placed as NLA strips at the strip's frames"),
+               ("MERGED", "One Action", "All lines keyed into one Action (rest between lines)")],
+        description="How Generate All places the lines on the character")
+    skip_done: BoolProperty(
+        name="Skip Done", default=True,
+        description="Keep lines already generated from the same audio and settings (resume an interrupted run)")
+
+
+CLASSES = (VOICE2FACE_PG_float, VOICE2FACE_PG_style_preset, VOICE2FACE_PG_reference, VOICE2FACE_PG_generation,
+           VOICE2FACE_PG_settings)
 
 
 def register() -> None:
