@@ -61,6 +61,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--threads", type=int, default=1, help="torch threads per process (default 1; use --workers "
                     "for more cores). Keep it fixed across runs: results are bit-identical for a fixed value")
     ap.add_argument("--no-blend", action="store_true", help="curve files only (no bpy needed)")
+    ap.add_argument("--live-link-csv", action="store_true", help="also write <line id>.csv beside each curve file: "
+                    "the Live Link Face CSV layout (ARKit blendshapes), for Unreal, Maya and MotionBuilder")
     ap.add_argument("--max-minutes", type=float, default=240.0, help="longest line accepted (default 240)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     ap.add_argument("--worker", default="", help=argparse.SUPPRESS)  # j/W: internal, set by --workers
@@ -209,6 +211,14 @@ def main(argv: list[str]) -> int:
                 batch.emit_event(events, **ev)
             account(ev, progress, summary, batch)
 
+    if worker is None and args.live_link_csv:  # from the curve files, so resumed lines get theirs too
+        from voice2face.core.runtime.live_link import curves_csv
+        ledger.reload()
+        for ln in (ln for ln in lines if ln.id in ledger.entries):
+            doc = batch.read_curves(args.out / ledger.entries[ln.id]["curves"])
+            curves_csv((args.out / ledger.entries[ln.id]["curves"]).with_suffix(".csv"), doc["values"],
+                       doc["channels"], doc["fps"])
+        summary.outputs["Live Link Face CSV"] = str(args.out / "curves" / "*.csv")
     if worker is None and not args.no_blend:
         ledger.reload()
         finished = [ln for ln in lines if ln.id in ledger.entries and ln.id not in

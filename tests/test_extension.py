@@ -25,6 +25,7 @@ SAMPLE = ROOT / "samples" / "sample_line.wav"
 def load_package_script():
     spec = importlib.util.spec_from_file_location("v2f_package", ROOT / "scripts" / "package.py")
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up
     spec.loader.exec_module(mod)
     return mod
 
@@ -161,7 +162,8 @@ install_s = time.perf_counter() - t
 import torch, importlib
 out = {"install_s": install_s, "addons": list(bpy.context.preferences.addons.keys()), "torch": torch.__file__,
        "torch_version": torch.__version__, "cuda": torch.backends.cuda.is_built()}
-bpy.ops.wm.read_factory_settings(use_empty=True)
+for o in list(bpy.data.objects):  # the startup cube, camera, light (factory settings would disable add-ons)
+    bpy.data.objects.remove(o)
 bpy.ops.voice2face.add_template_head()
 head = bpy.context.view_layer.objects.active
 se = bpy.context.scene.sequence_editor_create()
