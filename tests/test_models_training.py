@@ -168,7 +168,7 @@ def test_bundle_loading_refuses_damaged_files(tmp_path, bad, tiny_model):
         data = (folder / TENSORS).read_bytes()
         (folder / TENSORS).write_bytes(data[: len(data) // 2])
     elif bad == "version":
-        text = (folder / MANIFEST).read_text().replace('"format_version": 1', '"format_version": 99')
+        text = (folder / MANIFEST).read_text().replace('"version": 1', '"version": 99')
         (folder / MANIFEST).write_text(text)
     else:
         text = (folder / MANIFEST).read_text().replace('"fc_hidden": 32', '"fc_hidden": 33')

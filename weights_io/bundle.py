@@ -5,6 +5,7 @@ user can hand us: pickles (torch.save files) are refused outright, never unpickl
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -17,18 +18,19 @@ from safetensors.torch import load_file, save_file
 from ..core.head import channels
 from ..core.head.template_head import active_vertices, fingerprint, template_head
 from ..core.runtime import features
+from ..core.runtime.files import VERSION_KEY, FileFormatError, JsonObject, read_json_file, write_atomic
 from ..core.runtime.inference import Voice2FaceModel
 from ..core.runtime.models import CVAE, CVAEConfig, FaceMesh2Rig
 from ..core.runtime.tongue_mesh2rig import TongueMesh2Rig
 
 FORMAT = "voice2face-bundle"
-FORMAT_VERSION = 1
+VERSION = 1  # written as "version"; bundles from before read as "format_version" (the bundled one)
 MANIFEST = "manifest.json"
 TENSORS = "model.safetensors"
 BUNDLED = Path(__file__).resolve().parent / "bundled"
 
 
-class BundleError(ValueError):
+class BundleError(FileFormatError):
     """A model bundle that cannot be used; the message says which file and why."""
 
 
@@ -39,7 +41,7 @@ def save_bundle(model: Voice2FaceModel, folder: str | Path, training: dict | Non
     tensors = _tensors(model)
     manifest = {
         "format": FORMAT,
-        "format_version": FORMAT_VERSION,
+        VERSION_KEY: VERSION,
         "face_cvae": model.face.cfg.to_dict(),
         "tongue_cvae": model.tongue.cfg.to_dict(),
         "face_m2r": model.face_m2r.config(),
@@ -57,7 +59,7 @@ def save_bundle(model: Voice2FaceModel, folder: str | Path, training: dict | Non
     tmp = folder / (TENSORS + ".tmp")
     save_file(tensors, str(tmp))
     tmp.replace(folder / TENSORS)
-    (folder / MANIFEST).write_text(json.dumps(manifest, indent=1))
+    write_atomic(folder / MANIFEST, json.dumps(manifest, indent=1).encode())
     return folder
 
 
@@ -93,87 +95,96 @@ def model_fingerprint(model: Voice2FaceModel) -> str:
 
 
 def load_bundle(folder: str | Path = BUNDLED) -> Voice2FaceModel:
-    """Load and validate a bundle folder; raises BundleError naming the file and the problem."""
+    """Load and validate a bundle folder; raises BundleError naming the file, the field and the problem."""
     folder = Path(folder)
+    if not folder.is_dir():
+        raise BundleError(f"{folder}: {'is a file' if folder.exists() else 'does not exist'}; a Voice2Face bundle "
+                          f"is a folder with {MANIFEST} and {TENSORS}")
     manifest = _read_manifest(folder / MANIFEST)
+    face_cfg, tongue_cfg = _cvae_config(manifest, "face_cvae"), _cvae_config(manifest, "tongue_cvae")
+    m2r = manifest.object("face_m2r")
+    # in_dim and n_channels are checked against the template head below, before any layer exists
+    m2r_cfg = {"in_dim": m2r.integer("in_dim", lo=1), "n_channels": m2r.integer("n_channels", lo=1),
+               "hidden": m2r.integer("hidden", lo=1, hi=MAX_WIDTH)}
+    _check_dims(manifest, face_cfg, tongue_cfg, m2r_cfg)
+    st = manifest.object("feature_stats")
+    stats = features.FeatureStats(st.numbers("mean", features.N_FEATURES), st.numbers("std", features.N_FEATURES))
+    if not np.all(stats.std > 0):
+        raise st.fail("std", "holds zero or negative deviations")
+    scales = [manifest.number(k, lo=0.0) for k in ("face_offset_scale", "tongue_offset_scale")]
+    if min(scales) <= 0:
+        raise manifest.fail("face_offset_scale" if scales[0] <= 0 else "tongue_offset_scale", "should be positive")
+    bundled = manifest.object("presets", {})
+    presets = {k: bundled.numbers(k, face_cfg.z_dim) for k in bundled.keys()}
     tensors = _read_tensors(folder / TENSORS)
     where = str(folder / TENSORS)
-    try:
-        face = CVAE(CVAEConfig(**manifest["face_cvae"]))
-        tongue = CVAE(CVAEConfig(**manifest["tongue_cvae"]))
-        face_m2r = FaceMesh2Rig(**manifest["face_m2r"])
-        stats = features.FeatureStats.from_dict(manifest["feature_stats"])
-    except (TypeError, KeyError, ValueError) as e:
-        raise BundleError(f"{folder / MANIFEST}: bad architecture entry ({e}); re-export the bundle") from e
-    _check_dims(folder / MANIFEST, face, tongue, face_m2r)
+    face, tongue, face_m2r = CVAE(face_cfg), CVAE(tongue_cfg), FaceMesh2Rig(**m2r_cfg)
     for name, module in (("face", face), ("tongue", tongue), ("face_m2r", face_m2r)):
         _load_module(module, name, tensors, where)
     try:
         tongue_m2r = TongueMesh2Rig.from_arrays(
             {k: tensors[f"tongue_m2r.{k}"].numpy() for k in ("mean", "components", "coef", "lo", "hi")})
-    except (KeyError, ValueError) as e:
+    except (KeyError, ValueError, TypeError, RuntimeError) as e:
         raise BundleError(f"{where}: tongue Mesh2Rig tensors missing or mismatched ({e})") from e
-    presets = {k: np.asarray(v, np.float32) for k, v in manifest.get("presets", {}).items()}
-    for k, v in presets.items():
-        if v.shape != (face.cfg.z_dim,):
-            raise BundleError(f"{folder / MANIFEST}: preset '{k}' has {v.size} values, the model's latent has "
-                              f"{face.cfg.z_dim}")
-    model = Voice2FaceModel(face, tongue, face_m2r, tongue_m2r, stats, float(manifest["face_offset_scale"]),
-                            float(manifest["tongue_offset_scale"]), manifest["template_fingerprint"],
-                            presets).eval()
+    model = Voice2FaceModel(face, tongue, face_m2r, tongue_m2r, stats, scales[0], scales[1],
+                            manifest.string("template_fingerprint"), presets).eval()
     model.weights_fingerprint = _hash_tensors(tensors)
-    model.preset_corrections = _read_corrections(folder / MANIFEST, manifest, presets)
+    model.preset_corrections = _read_corrections(manifest, presets)
     return model
 
 
-def _read_corrections(path: Path, manifest: dict, presets: dict) -> dict:
+MAX_WIDTH = 4096  # layer widths: a bigger number is a damaged manifest, and would allocate gigabytes first
+
+
+def _cvae_config(manifest: JsonObject, key: str) -> CVAEConfig:
+    """A cVAE's layer sizes, each a whole number in range (checked before any layer is allocated)."""
+    cfg = manifest.object(key)
+    known = {f.name: f for f in dataclasses.fields(CVAEConfig)}
+    unknown = sorted(set(cfg.keys()) - set(known))
+    if unknown:
+        raise cfg.fail(unknown[0], f"is not a {key} setting (they are {', '.join(known)}); re-export the bundle")
+    values = {name: cfg.integer(name, lo=1, hi=None if name == "out_dim" else MAX_WIDTH) if name in cfg or f.default is dataclasses.MISSING
+              else f.default for name, f in known.items()}
+    if values["n_features"] != features.N_FEATURES:
+        raise cfg.fail("n_features", f"is {values['n_features']}; this add-on computes {features.N_FEATURES} "
+                                     "speech features")
+    return CVAEConfig(**values)
+
+
+def _read_corrections(manifest: JsonObject, presets: dict) -> dict:
     """Optional per-preset rig corrections (core.latent.RigCorrection) of bundled presets."""
     from ..core.runtime.style import RigCorrection
     out = {}
     n = len(channels.FACE_CHANNELS)
-    for k, v in (manifest.get("preset_corrections") or {}).items():
-        try:
-            gain, bias = np.asarray(v["gain"], np.float32), np.asarray(v["bias"], np.float32)
-        except (TypeError, KeyError, ValueError) as e:
-            raise BundleError(f"{path}: preset_corrections['{k}'] is malformed ({e})") from e
-        if k not in presets or gain.shape != (n,) or bias.shape != (n,) or not np.all(np.isfinite(gain + bias)):
-            raise BundleError(f"{path}: preset_corrections['{k}'] needs a preset of that name and {n} finite "
-                              "gains and offsets")
-        out[k] = RigCorrection(gain, bias)
+    for k, c in manifest.object("preset_corrections", {}).objects():
+        if k not in presets:
+            raise c.fail(None, f"corrects preset '{k}', which the bundle does not have")
+        out[k] = RigCorrection(c.numbers("gain", n), c.numbers("bias", n))
     return out
 
 
-def _check_dims(path: Path, face: CVAE, tongue: CVAE, face_m2r: FaceMesh2Rig) -> None:
+def _check_dims(manifest: JsonObject, face: CVAEConfig, tongue: CVAEConfig, m2r: dict) -> None:
     """The networks must produce exactly the template head's moving vertices."""
     d_face = 3 * len(active_vertices())
     d_tongue = 3 * len(template_head().tongue_basis)
-    for what, got, want in (("face cVAE output", face.cfg.out_dim, d_face),
-                            ("tongue cVAE output", tongue.cfg.out_dim, d_tongue),
-                            ("face Mesh2Rig input", face_m2r.in_dim, d_face),
-                            ("face Mesh2Rig output", face_m2r.n_channels, len(channels.FACE_CHANNELS))):
+    for key, got, want in (("face_cvae.out_dim", face.out_dim, d_face),
+                           ("tongue_cvae.out_dim", tongue.out_dim, d_tongue),
+                           ("face_m2r.in_dim", m2r["in_dim"], d_face),
+                           ("face_m2r.n_channels", m2r["n_channels"], len(channels.FACE_CHANNELS))):
         if got != want:
-            raise BundleError(f"{path}: {what} has {got} values, the template head needs {want}")
+            raise manifest.fail(key, f"is {got}; the template head needs {want}")
 
 
-def _read_manifest(path: Path) -> dict:
-    if not path.is_file():
-        raise BundleError(f"{path}: missing; a Voice2Face bundle is a folder with {MANIFEST} and {TENSORS}")
-    try:
-        manifest = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise BundleError(f"{path}: not valid JSON ({e}); the file is damaged, restore or re-export it") from e
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        raise BundleError(f"{path}: not a Voice2Face bundle manifest (format should be '{FORMAT}')")
-    if manifest.get("format_version") != FORMAT_VERSION:
-        raise BundleError(f"{path}: bundle format version {manifest.get('format_version')!r} is not supported "
-                          f"(this add-on reads version {FORMAT_VERSION}); update the add-on or re-export")
+def _read_manifest(path: Path) -> JsonObject:
+    manifest = read_json_file(path, FORMAT, VERSION, "Voice2Face bundle manifest", BundleError,
+                              hint="restore or re-export the bundle")
     for key, want in (("face_channels", list(channels.FACE_CHANNELS)),
                       ("tongue_channels", list(channels.TONGUE_CHANNELS))):
-        if manifest.get(key) != want:
-            raise BundleError(f"{path}: the bundle's {key} differ from this add-on's template rig")
-    if manifest.get("template_fingerprint") != fingerprint():
-        raise BundleError(f"{path}: trained on another template head (fingerprint "
-                          f"{manifest.get('template_fingerprint')!r}, this add-on's is {fingerprint()!r})")
+        if manifest.strings(key) != want:
+            raise manifest.fail(key, "differs from this add-on's template rig")
+    if manifest.string("template_fingerprint") != fingerprint():
+        raise manifest.fail("template_fingerprint", f"is {manifest.get('template_fingerprint')!r}: the bundle was "
+                            f"trained on another template head (this add-on's is {fingerprint()!r})")
     return manifest
 
 

@@ -21,6 +21,7 @@ from typing import Mapping
 import numpy as np
 
 from ..core.head.channels import FACE_CHANNELS
+from ..core.runtime.files import VERSION_KEY, read_json_file, write_atomic
 from ..core.runtime.style import (
     MAX_INTENSITY,
     RigCorrection,
@@ -114,7 +115,7 @@ def choose_style(model, preset: str, scene_presets: Mapping[str, Preset] | None 
 
 # ---------------------------------------------------------------------------- JSON files
 def preset_to_json(preset: Preset) -> str:
-    data = {"format": FORMAT, "version": VERSION, "name": preset.name,
+    data = {"format": FORMAT, VERSION_KEY: VERSION, "name": preset.name,
             "z": [float(x) for x in np.asarray(preset.z, np.float32)], "model": preset.model}
     if preset.correction is not None and not preset.correction.is_identity():
         data["face_channels"] = list(FACE_CHANNELS)
@@ -130,51 +131,28 @@ def save_preset(preset: Preset, path: str | Path) -> Path:
     if path.suffix.lower() != ".json":
         path = path.with_suffix(".json")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(preset_to_json(preset))
-    tmp.replace(path)
+    write_atomic(path, preset_to_json(preset).encode())
     return path
 
 
 def load_preset(path: str | Path, model=None) -> Preset:
-    """Read a preset file; with `model`, also refuse one made for another model."""
-    path = Path(path)
-    if not path.is_file():
-        raise PresetError(f"{path}: no such preset file")
-    try:
-        data = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise PresetError(f"{path}: not valid JSON ({e})") from e
-    if not isinstance(data, dict) or data.get("format") != FORMAT:
-        raise PresetError(f"{path}: not a Voice2Face style preset (format should be '{FORMAT}')")
-    if data.get("version") != VERSION:
-        raise PresetError(f"{path}: preset version {data.get('version')!r} is not supported (this add-on reads "
-                          f"version {VERSION})")
-    z, name, fp = data.get("z"), data.get("name"), data.get("model")
-    if not isinstance(name, str) or not name.strip():
-        raise PresetError(f"{path}: the preset has no name")
-    if not isinstance(fp, str):
-        raise PresetError(f"{path}: the preset has no model fingerprint")
-    if (not isinstance(z, list) or not z or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
-                                                     for x in z)):
-        raise PresetError(f"{path}: 'z' must be a non-empty list of numbers")
-    arr = np.asarray(z, np.float32)
-    if not np.all(np.isfinite(arr)):
-        raise PresetError(f"{path}: 'z' holds non-finite values")
+    """Read a preset file; with `model`, also refuse one made for another model. PresetError names
+    the file and the field."""
+    data = read_json_file(path, FORMAT, VERSION, "Voice2Face style preset", PresetError,
+                          hint="export the preset again")
+    name = data.string("name", nonempty=True)
+    fp = data.string("model")
+    z = data.numbers("z")
+    if not z.size:
+        raise data.fail("z", "is empty")
     correction = None
     if "rig_gain" in data or "rig_bias" in data:
-        if data.get("face_channels") != list(FACE_CHANNELS):
-            raise PresetError(f"{path}: the preset's face_channels differ from this add-on's template rig")
-        try:
-            gain = np.asarray(data["rig_gain"], np.float32)
-            bias = np.asarray(data["rig_bias"], np.float32)
-        except (KeyError, TypeError, ValueError) as e:
-            raise PresetError(f"{path}: 'rig_gain'/'rig_bias' must be lists of numbers ({e})") from e
-        if gain.shape != (len(FACE_CHANNELS),) or bias.shape != gain.shape or not np.all(np.isfinite(gain + bias)):
-            raise PresetError(f"{path}: 'rig_gain' and 'rig_bias' need {len(FACE_CHANNELS)} finite values each")
-        correction = RigCorrection(gain, bias)
-    preset = Preset(name.strip(), arr, fp, data.get("info") if isinstance(data.get("info"), dict) else {},
-                    correction)
+        if data.strings("face_channels") != list(FACE_CHANNELS):
+            raise data.fail("face_channels", "differs from this add-on's template rig")
+        n = len(FACE_CHANNELS)
+        correction = RigCorrection(data.numbers("rig_gain", n), data.numbers("rig_bias", n))
+    info = data.get("info")
+    preset = Preset(name.strip(), z, fp, info if isinstance(info, dict) else {}, correction)
     if model is not None:
         check_preset(model, preset, where=str(path))
     return preset
