@@ -16,6 +16,7 @@ import numpy as np
 
 from ..core.head import channels
 from ..core.runtime.batch import Line, Problem, read_curves
+from ..core.runtime.files import article
 from ..core.runtime.retime import curves_at_times
 from . import keying, sound, targets
 from .blender_head import build_template_head
@@ -56,7 +57,7 @@ def character(scene, name: str, log: Callable[[str], None] = print) -> targets.C
         if head is None:
             raise LookupError(f"target object '{name}' is not in scene '{scene.name}'")
         if head.type != "MESH":
-            raise LookupError(f"target '{name}' is a {head.type.lower()}, not the head mesh")
+            raise LookupError(f"target '{name}' is {article(head.type.lower())}, not the head mesh")
     else:
         head = default_head(scene, log)
     settings = getattr(scene, "voice2face", None)
@@ -78,11 +79,19 @@ def key_curves(line_id: str, doc: dict, chans: list[keying.ChannelTarget], scene
 
 
 def build_blend(items: list[tuple[Line, Path]], out_blend: Path, scene_path: str | Path | None, default_target: str,
-                log: Callable[[str], None] = print) -> list[Problem]:
-    """Key every (line, curve file) into the scene and save it as `out_blend`; problems per line."""
-    scene = open_scene(scene_path)
+                log: Callable[[str], None] = print) -> tuple[int, list[Problem], str]:
+    """Key every (line, curve file) into the scene and save it as `out_blend`.
+
+    Returns (Actions keyed, the lines that could not be keyed, and why the .blend could not be
+    opened or saved, or ""). A damaged curve file fails its line, never the run.
+    """
+    try:
+        scene = open_scene(scene_path)
+    except RuntimeError as e:
+        return 0, [], f"cannot open the scene {scene_path}: {_first_line(e)}"
     problems: list[Problem] = []
     resolved: dict[str, tuple[list[keying.ChannelTarget], list[str]] | Exception] = {}
+    keyed = 0
     for line, curve_path in items:
         name = line.target or default_target
         if name not in resolved:
@@ -104,8 +113,18 @@ def build_blend(items: list[tuple[Line, Path]], out_blend: Path, scene_path: str
             continue
         try:
             key_curves(line.id, read_curves(curve_path), r[0], scene)
-        except (ValueError, KeyError) as e:
-            problems.append(Problem(line.id, str(curve_path), f"cannot key the curve file: {e}"))
-    out_blend.parent.mkdir(parents=True, exist_ok=True)
-    bpy.ops.wm.save_as_mainfile(filepath=str(out_blend), copy=True)
-    return problems
+            keyed += 1
+        except ValueError as e:
+            problems.append(Problem(line.id, str(curve_path), f"not keyed: {e}"))
+    try:
+        out_blend.parent.mkdir(parents=True, exist_ok=True)
+        bpy.ops.wm.save_as_mainfile(filepath=str(out_blend), copy=True)
+    except (OSError, RuntimeError) as e:
+        return 0, problems, f"cannot save {out_blend} ({_first_line(e)}); the curve files are complete"
+    return keyed, problems, ""
+
+
+def _first_line(err: Exception) -> str:
+    """bpy.ops errors repeat 'Error: ' and end in a newline."""
+    text = str(err).strip().splitlines()
+    return (text[0] if text else type(err).__name__).removeprefix("Error: ")

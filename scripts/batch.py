@@ -11,7 +11,10 @@ force-aligned p, b, m instead of --lip-seals' recognizer. Per line it writes
 OUT/curves/<line id>.json (docs/curve_format.md) and keys an Action 'V2F_<line id>' (fake user)
 on the target; the Actions are saved in OUT/lines.blend (with --shard i/N:
 OUT/blend/shard-i-of-N.blend). A rerun skips lines whose audio, model, preset, lip seals and
-transcript are unchanged. A bad line is reported and skipped; the exit status is 1 if any line failed.
+transcript are unchanged and whose curve file is intact (a damaged one is made again). A bad line
+or manifest row is reported (with its line number) and the others still run; the exit status is 1
+if any failed, 2 if nothing could start (bad --out, model, or another run on the same lines: one
+run at a time per output folder and shard, see core/runtime/batch.claim_lines).
 
   --workers N    N processes on this machine (results identical to 1 process)
   --shard i/N    only every N-th line from the i-th (0-based): one job of a cluster array.
@@ -111,9 +114,10 @@ def run_workers(args, argv, lines, todo, progress, summary, batch) -> None:
         if ev is None:
             running -= 1
             continue
-        if "line" not in ev:
+        if not isinstance(ev.get("line"), str):
             continue
-        seen.add(ev["line"])
+        if ev.get("status") in ("ok", "failed"):
+            seen.add(ev["line"])
         account(ev, progress, summary, batch)
     for j, p in enumerate(procs):
         rc = p.wait()
@@ -123,22 +127,48 @@ def run_workers(args, argv, lines, todo, progress, summary, batch) -> None:
                 if ln.id in todo_ids and ln.id not in seen:
                     summary.problems.append(batch.Problem(ln.id, ln.source or str(ln.audio),
                                                           f"worker {j} ended with exit status {rc} first"))
-                    progress.update("failed")
+                    progress.update("failed", line=ln.id)
 
 
 def account(ev: dict, progress, summary, batch) -> None:
-    status = ev["status"]
+    """One worker event: a line started (for the heartbeat), generated or failed."""
+    status = ev.get("status")
+    if status == "working":
+        progress.working(ev["line"], ev.get("seconds", 0.0))
+        return
     if status == "ok":
         summary.done.append(ev["line"])
         summary.audio_seconds += ev.get("seconds", 0.0)
     elif status == "failed":
         summary.problems.append(batch.Problem(ev["line"], ev.get("where", ""), ev.get("message", "")))
-    progress.update(status, ev.get("seconds", 0.0))
+    progress.update(status, ev.get("seconds", 0.0), line=ev["line"])
+
+
+def prepare_out(out: Path) -> str | None:
+    """Make the output folder; None, or why it cannot be used (checked before any work is done)."""
+    if out.exists() and not out.is_dir():
+        return f"--out {out} is a file, not a folder: choose a folder for the curve files, ledger and .blend"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        return (f"cannot write to the output folder {out} ({e.strerror or e}): choose a folder you can write "
+                "to with --out")
+    return None
 
 
 def main(argv: list[str]) -> int:
     t0 = time.monotonic()
     args = parse_args(argv)
+    if args.scene and not Path(args.scene).is_file():
+        print(f"error: --scene {args.scene}: no such .blend file", file=sys.stderr)
+        return 2
+    bad_out = prepare_out(args.out)  # before the slow imports: a bad --out fails at once
+    if bad_out:
+        print(f"error: {bad_out}", file=sys.stderr)
+        return 2
     try:
         import torch
     except ImportError as e:
@@ -156,13 +186,29 @@ def main(argv: list[str]) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    claim = None
+    if worker is None:  # workers run under their parent's claim
+        try:
+            claim = batch.claim_lines(args.out, shard_i, shard_n)
+        except (batch.BatchBusy, OSError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
     bundle_dir = Path(args.model or BUNDLED)
     try:
         model = cached_bundle(bundle_dir)
-    except BundleError as e:
+        model_fp = batch.bundle_fingerprint(bundle_dir)
+    except (BundleError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    model_fp = batch.bundle_fingerprint(bundle_dir)
+    try:
+        return run(args, argv, batch, model, model_fp, shard_i, shard_n, worker, t0)
+    finally:
+        if claim is not None:
+            claim.release()
+
+
+def run(args, argv, batch, model, model_fp: str, shard_i: int, shard_n: int, worker, t0: float) -> int:
+    """The lines of this run, generated (in workers or here), keyed into the .blend, summarized."""
     all_lines, input_problems = batch.read_inputs(args.input)
     lines = batch.shard(all_lines, shard_i, shard_n)
     name = batch.shard_name(shard_i, shard_n)
@@ -170,7 +216,8 @@ def main(argv: list[str]) -> int:
         lines = batch.shard(lines, *worker)
         name += f".worker-{worker[0]}-of-{worker[1]}"
         input_problems = []  # the parent reports those
-    args.out.mkdir(parents=True, exist_ok=True)
+    elif shard_n > 1:
+        input_problems = batch.shard(input_problems, shard_i, shard_n)  # each job reports its share of them
     ledger = batch.Ledger(args.out, name)
 
     styles: dict[str, object] = {}
@@ -199,10 +246,15 @@ def main(argv: list[str]) -> int:
     if args.workers > 1 and len(todo) > 1:
         run_workers(args, argv, lines, todo, progress, summary, batch)
     else:
+        def started(line_id: str, seconds: float) -> None:
+            if events is not None:
+                batch.emit_event(events, line=line_id, status="working", seconds=seconds)
+            progress.working(line_id, seconds)
+
         for ln in todo:
             preset = ln.preset or args.preset
             seconds, problem = batch.generate_line(ln, model, style_of(preset), preset, model_fp, args.out, ledger,
-                                                   args.max_minutes * 60, args.lip_seals)
+                                                   args.max_minutes * 60, args.lip_seals, started)
             ev = {"line": ln.id, "status": "ok", "seconds": seconds} if problem is None else \
                 {"line": ln.id, "status": "failed", "where": problem.where, "message": problem.message}
             if events is not None:
@@ -211,18 +263,26 @@ def main(argv: list[str]) -> int:
 
     if worker is None and not args.no_blend:
         ledger.reload()
-        finished = [ln for ln in lines if ln.id in ledger.entries and ln.id not in
-                    {p.line for p in summary.problems}]
-        items = [(ln, args.out / ledger.entries[ln.id]["curves"]) for ln in finished]
+        failed = {p.line for p in summary.problems[len(input_problems):]}  # a duplicate row's id is the first's
+        finished = [ln for ln in lines if ln.id in ledger.entries and ln.id not in failed]
+        items = [(ln, batch.curve_path(args.out, ln.id)) for ln in finished]
         out_blend = args.out / ("lines.blend" if not args.shard else f"blend/{name}.blend")
-        summary.problems += blend_step(items, out_blend, args)
-        summary.outputs[".blend"] = f"{out_blend} ({len(items)} Actions)"
+        keyed, problems, error = blend_step(items, out_blend, args)
+        for p in problems:
+            summary.fail(p)
+        if error:
+            summary.errors.append(error)
+        else:
+            summary.outputs[".blend"] = f"{out_blend} ({keyed} Actions)"
     summary.outputs["curve files"] = str(args.out / "curves")
     summary.wall_seconds = time.monotonic() - t0
     if worker is None:
-        print(summary.text())
         report = args.out / (f"summary-{name}.json" if args.shard else "summary.json")
-        report.write_text(json.dumps(summary.to_dict(), indent=1, ensure_ascii=False))
+        try:
+            batch.write_atomic(report, json.dumps(summary.to_dict(), indent=1, ensure_ascii=False).encode())
+        except OSError as e:
+            summary.errors.append(f"cannot write {report}: {e.strerror or e}")
+        print(summary.text())
     return 0 if summary.ok else 1
 
 
@@ -235,9 +295,14 @@ def preset_style(model, preset: str):
         return e
 
 
-def blend_step(items, out_blend: Path, args) -> list:
+def blend_step(items, out_blend: Path, args) -> tuple[int, list, str]:
+    """Key the finished lines into the scene and save it: (Actions keyed, line problems, run error or "")."""
     os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="v2f-batch-blender-"))
-    import bpy  # noqa: F401
+    try:
+        import bpy  # noqa: F401
+    except ImportError as e:
+        return 0, [], (f"no .blend: this Python has no bpy ({e}); run the batch in Blender, pip install bpy, "
+                       "or pass --no-blend for curve files only")
     from voice2face.operators import batch as bpy_batch
     return bpy_batch.build_blend(items, out_blend, args.scene or None, args.target,
                                  log=lambda m: print(m, file=sys.stderr))

@@ -23,16 +23,20 @@ recognizer's (`lip_seals.seal_weights`); a text that cannot be used fails that l
 Resume ledger: `<out>/ledger/<shard>.jsonl`, one JSON object per finished line, appended by the
 process that made it (so concurrent workers and cluster jobs never write the same file). A line
 is skipped when an entry has the same audio (size and mtime, or else sha1), model, preset, lip
-seals and transcript, and the curve file still exists.
+seals and transcript, and the curve file is still there with the sha1 the entry recorded (a
+damaged or edited one is made again). `claim_lines` keeps a second run off the same lines.
 """
 from __future__ import annotations
 
 import csv
 import hashlib
 import json
+import math
 import os
 import re
+import socket
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,7 +45,7 @@ from urllib.parse import quote
 
 import numpy as np
 
-from .files import write_atomic
+from .files import FileFormatError, FileLock, hold_lock, lock_info, read_json_file, try_lock, write_atomic
 from .progress import format_seconds
 
 FORMAT = "voice2face-curves"
@@ -98,58 +102,85 @@ def parse_manifest(path: str | os.PathLike) -> tuple[list[Line], list[Problem]]:
     Columns: line_id, audio, target (optional), preset (optional), text (optional: the line's
     transcript). A header row naming them is optional (without one, that column order is
     assumed). Relative audio paths are relative to the manifest's folder. Blank lines and lines
-    starting with '#' are ignored.
+    starting with '#' are ignored. Each row is one line of the file: a malformed row (a stray
+    quote) is reported with its line number and the rows after it are still read, where csv's
+    multi-line fields would swallow every row up to the next quote.
     """
     path = Path(path)
     base = path.resolve().parent
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError as e:
+        return [], [Problem("", str(path), f"cannot read the manifest: byte {e.start} is not UTF-8 text; save it "
+                            "as UTF-8 CSV")]
+    except OSError as e:
+        return [], [Problem("", str(path), f"cannot read the manifest: {e.strerror or e}")]
     lines: list[Line] = []
     problems: list[Problem] = []
     seen: dict[str, str] = {}
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except (OSError, UnicodeDecodeError) as e:
-        return [], [Problem("", str(path), f"cannot read the manifest: {e}")]
-    rows = list(csv.reader(text.splitlines()))
     columns = list(MANIFEST_COLUMNS)
-    start = 0
-    for i, row in enumerate(rows):
-        if not row or not "".join(row).strip() or row[0].lstrip().startswith("#"):
-            continue
-        head = [c.strip().lower() for c in row]
-        if head and head[0] in ("line_id", "id", "line"):
-            aliases = {"id": "line_id", "line": "line_id", "path": "audio", "file": "audio", "style": "preset",
-                       "object": "target", "transcript": "text"}
-            columns = [aliases.get(c, c) for c in head]
-            unknown = [c for c in columns if c not in MANIFEST_COLUMNS]
-            if "audio" not in columns or unknown:
-                return [], [Problem("", f"{path}:{i + 1}", f"bad header {row}: columns are "
-                                    f"{', '.join(MANIFEST_COLUMNS)} (target, preset and text optional)")]
-            start = i + 1
-        break
-    for i in range(start, len(rows)):
-        row = rows[i]
+    header_checked = False
+    for i, raw in enumerate(text.splitlines()):
         where = f"{path.name}:{i + 1}"
-        if not row or not "".join(row).strip() or row[0].lstrip().startswith("#"):
+        if not raw.strip() or raw.lstrip().startswith("#"):
             continue
-        if len(row) > len(columns):
-            problems.append(Problem(row[0].strip(), where, f"{len(row)} columns, expected at most {len(columns)} "
-                                    f"({', '.join(columns)})"))
+        try:
+            row = [c.strip() for c in next(csv.reader([raw], strict=True))]
+        except csv.Error as e:
+            problems.append(Problem(_row_id(raw), where, f"malformed CSV row ({e}): {raw[:80]!r}. Each row is one "
+                                    "line 'line_id,audio[,target[,preset[,text]]]'; quote a whole field, and "
+                                    "double a quote inside one"))
             continue
-        rec = dict(zip(columns, (c.strip() for c in row)))
-        line_id, audio = rec.get("line_id", ""), rec.get("audio", "")
-        bad = check_line_id(line_id)
-        if bad is None and not audio:
-            bad = "no audio path"
-        if bad is None and line_id in seen:
-            bad = f"duplicate line id '{line_id}' (first at {seen[line_id]})"
+        if not header_checked:
+            header_checked = True
+            if row[0].lower() in ("line_id", "id", "line"):
+                named = [MANIFEST_ALIASES.get(c.lower(), c.lower()) for c in row]
+                unknown = [c for c in named if c not in MANIFEST_COLUMNS]
+                if "audio" not in named or unknown or len(set(named)) < len(named):
+                    return [], problems + [Problem("", where, f"bad header {row}: columns are "
+                                                   f"{', '.join(MANIFEST_COLUMNS)} (target, preset and text "
+                                                   "optional), each once")]
+                columns = named
+                continue
+        line, bad = _manifest_line(row, columns, base, where)
+        if bad is None and line.id in seen:
+            bad = f"duplicate line id '{line.id}' (first at {seen[line.id]})"
         if bad is not None:
-            problems.append(Problem(line_id, where, bad))
+            problems.append(Problem(row[0] if row else "", where, bad))
             continue
-        seen[line_id] = where
-        p = Path(os.path.expanduser(audio))
-        lines.append(Line(line_id, p if p.is_absolute() else base / p, rec.get("target", ""), rec.get("preset", ""),
-                          where, rec.get("text", "")))
+        seen[line.id] = where
+        lines.append(line)
     return lines, problems
+
+
+MANIFEST_ALIASES = {"id": "line_id", "line": "line_id", "path": "audio", "file": "audio", "style": "preset",
+                    "object": "target", "transcript": "text"}
+
+
+def _row_id(raw: str) -> str:
+    """The line id of a row csv cannot parse: what comes before the first comma, if it looks like one."""
+    head = raw.split(",", 1)[0].strip()
+    return head if check_line_id(head) is None and '"' not in head else ""
+
+
+def _manifest_line(row: list[str], columns: list[str], base: Path, where: str) -> tuple[Line | None, str | None]:
+    """One parsed row as a Line, or (None, why not)."""
+    if len(row) > len(columns):
+        return None, f"{len(row)} columns, expected at most {len(columns)} ({', '.join(columns)})"
+    rec = dict(zip(columns, row))
+    line_id, audio = rec.get("line_id", ""), rec.get("audio", "")
+    bad = check_line_id(line_id)
+    if bad is None and not audio:
+        bad = "no audio path"
+    for col in ("audio", "target", "preset"):
+        if bad is None and any(ord(c) < 32 for c in rec.get(col, "")):
+            bad = f"the {col} column has control characters"
+    if bad is not None:
+        return None, bad
+    p = Path(os.path.expanduser(audio))
+    text = " ".join(rec.get("text", "").split())
+    return Line(line_id, p if p.is_absolute() else base / p, rec.get("target", ""), rec.get("preset", ""),
+                where, text), None
 
 
 def scan_folder(folder: str | os.PathLike) -> tuple[list[Line], list[Problem]]:
@@ -256,18 +287,28 @@ def write_curves(path: Path, doc: dict) -> bytes:
     return data
 
 
+class CurveFileError(FileFormatError):
+    """A curve file that cannot be used (damaged, foreign, another version); names the file and the field."""
+
+
 def read_curves(path: str | os.PathLike) -> dict:
-    """A curve file, validated; ValueError names the file and the problem."""
-    try:
-        doc = json.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ValueError(f"{path}: not a readable curve file ({e})") from e
-    if not isinstance(doc, dict) or doc.get("format") != FORMAT or doc.get("version") != VERSION:
-        raise ValueError(f"{path}: not a {FORMAT} version {VERSION} file")
-    vals = np.asarray(doc["values"], np.float64)
-    if vals.ndim != 2 or vals.shape != (doc["frame_count"], len(doc["channels"])):
-        raise ValueError(f"{path}: values are {vals.shape}, expected ({doc['frame_count']}, {len(doc['channels'])})")
-    return doc
+    """A curve file, validated (every field `curve_document` writes); CurveFileError names the file and field."""
+    doc = read_json_file(path, FORMAT, VERSION, "Voice2Face curve file", CurveFileError,
+                         hint="delete it (and rerun the batch) to make it again")
+    names = doc.strings("channels")
+    n = doc.integer("frame_count", lo=0)
+    values = doc.matrix("values", n, len(names))
+    fps = doc.number("fps", lo=1.0, hi=1000.0)
+    audio = doc.object("audio")
+    audio.string("path")
+    audio.number("seconds", lo=0.0)
+    for key in ("line", "model", "preset"):
+        doc.string(key)
+    doc.string("lip_seals", "phones")
+    doc.string("transcript", "")
+    out = dict(doc.data)
+    out["values"], out["fps"] = values.tolist(), int(fps) if fps.is_integer() else fps
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -304,6 +345,10 @@ def style_fingerprint(style) -> str:
     return sha.hexdigest()[:16]
 
 
+def _number(x) -> float:
+    return float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) else 0.0
+
+
 class Ledger:
     """Finished lines of an output folder, read from all `ledger/*.jsonl`; appends to this process's file."""
 
@@ -317,17 +362,23 @@ class Ledger:
     def reload(self) -> None:
         self.entries.clear()
         for p in sorted(self.dir.glob("*.jsonl")) if self.dir.is_dir() else []:
-            for text in p.read_text(encoding="utf-8", errors="replace").splitlines():
+            try:
+                text = p.read_text(encoding="utf-8", errors="replace")
+            except OSError:
+                continue  # unreadable: its lines are redone
+            for row in text.splitlines():
                 try:
-                    e = json.loads(text)
-                except json.JSONDecodeError:
+                    e = json.loads(row)
+                except ValueError:
                     continue  # a line cut short by a crash: that line is simply redone
-                if isinstance(e, dict) and "line" in e:
+                if isinstance(e, dict) and isinstance(e.get("line"), str) and isinstance(e.get("curves"), str):
                     prev = self.entries.get(e["line"])
-                    if prev is None or e.get("time", 0) >= prev.get("time", 0):
+                    if prev is None or _number(e.get("time")) >= _number(prev.get("time")):
                         self.entries[e["line"]] = e
 
     def is_done(self, line: Line, model: str, preset: str, preset_z: str, lip_seals: str = "phones") -> bool:
+        """True if the line's curve file is there, intact (its sha1 is the ledger's), and was made from
+        the same audio, model, preset, lip seals and transcript. Anything else is redone."""
         e = self.entries.get(line.id)
         if e is None or e.get("model") != model or e.get("preset") != preset or e.get("preset_z") != preset_z:
             return False
@@ -335,13 +386,16 @@ class Ledger:
             return False
         if e.get("transcript", "") != line.text:
             return False
-        if not (self.out / e.get("curves", "")).is_file():
+        curves = curve_path(self.out, line.id)
+        if e.get("curves") != curves.relative_to(self.out).as_posix():
             return False
-        a = e.get("audio", {})
         try:
+            if file_sha1(curves) != e.get("curves_sha1"):
+                return False  # damaged, edited or cut short since: made again
             st = line.audio.stat()
-        except OSError:
+        except (OSError, ValueError):
             return False
+        a = e.get("audio") if isinstance(e.get("audio"), dict) else {}
         if a.get("path") != str(line.audio) or a.get("size") != st.st_size:
             return False
         return a.get("mtime_ns") == st.st_mtime_ns or a.get("sha1") == file_sha1(line.audio)
@@ -349,11 +403,57 @@ class Ledger:
     def add(self, entry: dict) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
         entry = dict(entry, time=time.time())
-        with open(self.path, "a", encoding="utf-8") as f:
-            f.write(json.dumps(entry, ensure_ascii=False) + "\n")
+        with open(self.path, "a+b") as f:
+            f.seek(0, os.SEEK_END)
+            cut = False
+            if f.tell() > 0:  # a crash may have cut the last entry short: never glue this one onto it
+                f.seek(-1, os.SEEK_END)
+                cut = f.read(1) != b"\n"
+            f.write((("\n" if cut else "") + json.dumps(entry, ensure_ascii=False) + "\n").encode())
             f.flush()
             os.fsync(f.fileno())
         self.entries[entry["line"]] = entry
+
+
+# ---------------------------------------------------------------------------------------------
+# One run per set of lines
+
+class BatchBusy(RuntimeError):
+    """Another live run is working on some of the same lines in the same output folder."""
+
+
+def claim_lines(out: Path, index: int = 0, count: int = 1) -> FileLock:
+    """Lock shard `index` of `count` of `out` for this process; BatchBusy names the run holding
+    any of its lines.
+
+    Two runs on the same lines would both redo them (and race on the ledger), so a second one is
+    refused. Cluster jobs of one array (i/N, j/N) share no line and run side by side; shards of
+    different splits i/N and j/M share lines exactly when i = j (mod gcd(N, M)). The locks are
+    flocks (`files.try_lock`): a killed run leaves no stale lock.
+    """
+    folder = Path(out) / "locks"
+    folder.mkdir(parents=True, exist_ok=True)
+    guard = hold_lock(folder / "guard")
+    try:
+        for p in sorted(folder.glob("shard-*.lock")):
+            m = re.fullmatch(r"shard-(\d+)-of-(\d+)\.lock", p.name)
+            if not m or (index - int(m.group(1))) % math.gcd(count, int(m.group(2))):
+                continue
+            probe = try_lock(p)
+            if probe is None:
+                who = lock_info(p)
+                raise BatchBusy(f"another batch run is already working on these lines in {out} "
+                                f"(pid {who.get('pid', '?')} on {who.get('host', '?')}, started "
+                                f"{who.get('started', '?')}, {p.stem}). Wait for it to finish, or give this run "
+                                "another --out; for more cores use --workers N, for cluster jobs --shard i/N")
+            probe.release()
+        mine = try_lock(folder / f"{shard_name(index, count)}.lock",
+                        {"pid": os.getpid(), "host": socket.gethostname(),
+                         "started": time.strftime("%Y-%m-%d %H:%M:%S")})
+        assert mine is not None, "checked above, under the guard"
+        return mine
+    finally:
+        guard.release()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -361,17 +461,32 @@ class Ledger:
 
 class BatchProgress:
     """Lines done, failed, throughput and time left: redrawn in place on a terminal, a log line
-    every `every_s` seconds otherwise (cluster logs)."""
+    every `every_s` seconds otherwise (cluster logs). While a line is being worked on, a heartbeat
+    says which and for how long, so a 20-minute line never looks like a hang."""
 
     def __init__(self, total: int, stream=None, every_s: float = 10.0, tty: bool | None = None):
         self.total, self.stream = total, stream or sys.stderr
         self.tty = self.stream.isatty() if tty is None else tty
         self.every_s = 0.2 if self.tty else every_s
+        self.heartbeat_s = 1.0 if self.tty else every_s
         self.done = self.failed = self.skipped = 0
         self.audio_s = 0.0
         self.t0 = self.last = time.monotonic()
+        self.working_on: dict[str, tuple[float, float]] = {}  # line -> (audio seconds, start)
+        self._lock = threading.Lock()
+        self._beat: threading.Thread | None = None
 
-    def update(self, status: str, audio_s: float = 0.0, force: bool = False) -> None:
+    def working(self, line: str, audio_s: float) -> None:
+        """`line` (of `audio_s` seconds) is being generated now; starts the heartbeat."""
+        with self._lock:
+            self.working_on[line] = (audio_s, time.monotonic())
+        if self._beat is None:
+            self._beat = threading.Thread(target=self._heartbeat, daemon=True)
+            self._beat.start()
+
+    def update(self, status: str, audio_s: float = 0.0, force: bool = False, line: str = "") -> None:
+        with self._lock:
+            self.working_on.pop(line, None)
         if status == "ok":
             self.done += 1
             self.audio_s += audio_s
@@ -393,32 +508,69 @@ class BatchProgress:
                 f"({self.done} done, {self.skipped} skipped, {self.failed} failed) | {rate:.2f} lines/s, "
                 f"{self.audio_s / elapsed:.1f} audio-s/s | elapsed {format_seconds(elapsed)} left {format_seconds(left)}")
 
+    def current(self) -> str:
+        """The longest-running line in progress, with its audio length and time on it ("" if none)."""
+        with self._lock:
+            if not self.working_on:
+                return ""
+            line, (audio_s, start) = min(self.working_on.items(), key=lambda kv: kv[1][1])
+        busy = time.monotonic() - start
+        speed = self.audio_s / max(start - self.t0, 1e-9) if self.done else 0.0  # audio-s/s before this line
+        guess = f", about {format_seconds(audio_s / speed - busy)} left at this run's speed" if speed > 0 else ""
+        return f"working on '{line}' ({audio_s / 60:.1f} min of audio) for {format_seconds(busy)}{guess}"
+
     def draw(self, force: bool = False) -> None:
         now = time.monotonic()
         finished = self.done + self.failed + self.skipped
         if not force and now - self.last < self.every_s and finished < self.total:
             return
-        self.last = now
-        if self.tty:
-            self.stream.write("\r" + self.line() + ("\n" if finished >= self.total else ""))
-        else:
-            self.stream.write(self.line() + "\n")
-        self.stream.flush()
+        self._write(self.line(), finished >= self.total)
+
+    def _write(self, text: str, final: bool = False) -> None:
+        with self._lock:
+            self.last = time.monotonic()
+            if self.tty:
+                self.stream.write("\r" + text + "\x1b[K" + ("\n" if final else ""))
+            else:
+                self.stream.write(text + "\n")
+            self.stream.flush()
+
+    def _heartbeat(self) -> None:
+        while True:
+            time.sleep(self.heartbeat_s)
+            now = time.monotonic()
+            with self._lock:
+                starts = [t for _, t in self.working_on.values()]
+                quiet = now - self.last
+            if starts and now - min(starts) >= self.heartbeat_s and quiet >= self.heartbeat_s:
+                self._write(self.line() + " | " + self.current())
 
 
 @dataclass
 class Summary:
+    """What a run did. Every input line or row is counted once: generated, skipped or failed
+    (`total` is their sum); `errors` are the run's own problems (a .blend or summary not saved)."""
+
     total: int = 0
     done: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     problems: list[Problem] = field(default_factory=list)
+    errors: list[str] = field(default_factory=list)
     audio_seconds: float = 0.0
     wall_seconds: float = 0.0
     outputs: dict[str, str] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
-        return not self.problems
+        return not self.problems and not self.errors
+
+    def fail(self, problem: Problem) -> None:
+        """A line that failed a later step (its Action) counts as failed, no longer as generated or skipped."""
+        if problem.line in self.done:
+            self.done.remove(problem.line)
+        elif problem.line in self.skipped:
+            self.skipped.remove(problem.line)
+        self.problems.append(problem)
 
     def text(self) -> str:
         rate = self.audio_seconds / self.wall_seconds if self.wall_seconds > 0 else 0.0
@@ -431,12 +583,14 @@ class Summary:
             out.append("  FAILED:")
             for p in self.problems:
                 out.append(f"    {p.line or '-'} ({p.where}): {p.message}")
+        for e in self.errors:
+            out.append(f"  ERROR: {e}")
         return "\n".join(out)
 
     def to_dict(self) -> dict:
         return {"total": self.total, "done": self.done, "skipped": self.skipped,
-                "failed": [p.__dict__ for p in self.problems], "audio_seconds": self.audio_seconds,
-                "wall_seconds": self.wall_seconds, "outputs": self.outputs}
+                "failed": [p.__dict__ for p in self.problems], "errors": self.errors,
+                "audio_seconds": self.audio_seconds, "wall_seconds": self.wall_seconds, "outputs": self.outputs}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -478,9 +632,11 @@ def curve_path(out: Path, line_id: str) -> Path:
 
 
 def generate_line(line: Line, model, style, preset: str, model_fp: str, out: Path, ledger: Ledger,
-                  max_seconds: float = MAX_LINE_SECONDS, lip_seals: str = "phones") -> tuple[float, Problem | None]:
+                  max_seconds: float = MAX_LINE_SECONDS, lip_seals: str = "phones",
+                  on_start: Callable[[str, float], None] | None = None) -> tuple[float, Problem | None]:
     """Audio -> curve file + ledger entry. Returns (audio seconds, None) or (0, the problem).
 
+    `on_start(line id, audio seconds)` is called once the audio is decoded (progress of long lines).
     Any error is caught and returned: a bad file never stops the batch.
     """
     from ..head import channels
@@ -492,6 +648,8 @@ def generate_line(line: Line, model, style, preset: str, model_fp: str, out: Pat
     where = line.source or str(line.audio)
     try:
         samples = load_audio(line.audio, max_seconds=max_seconds)
+        if on_start is not None:
+            on_start(line.id, len(samples) / SAMPLE_RATE)
         stamp = audio_stamp(line.audio)
         values = line_curves(model, samples, style, lip_seals, line.text or None)
         seconds = len(samples) / SAMPLE_RATE
@@ -509,5 +667,7 @@ def generate_line(line: Line, model, style, preset: str, model_fp: str, out: Pat
         return 0.0, Problem(line.id, where, str(e))
     except MemoryError:
         return 0.0, Problem(line.id, where, "out of memory")
+    except OSError as e:
+        return 0.0, Problem(line.id, where, f"cannot write its files in {out}: {e.strerror or e}")
     except Exception as e:  # noqa: BLE001 - one bad line must not end a 100k-line batch
         return 0.0, Problem(line.id, where, f"{type(e).__name__}: {e}")
