@@ -8,6 +8,7 @@ bpy-free.
 from __future__ import annotations
 
 import re
+import unicodedata
 
 import numpy as np
 
@@ -49,30 +50,66 @@ def _spell_digits(text: str) -> str:
     return re.sub(r"\d{1,3}(?:,\d{3})+(?:\.\d+)?|\d+(?:\.\d+)?", lambda m: f" {number(m)} ", text)
 
 
+# Latin letters NFKD does not take apart into a base letter and a mark
+_UNSPLIT = str.maketrans({"ß": "ss", "æ": "ae", "œ": "oe", "ø": "o", "ł": "l", "đ": "d", "ð": "d", "þ": "th",
+                          "ı": "i", "ŀ": "l"})
+
+
+def fold(word: str) -> str:
+    """A word's letters without accents ("café" -> "cafe", "Straße" -> "strasse"), lower case. Letters of
+    other scripts are kept as they are: no English word is spelled with them."""
+    parts = unicodedata.normalize("NFKD", word.lower().translate(_UNSPLIT))
+    return "".join(c for c in parts if not unicodedata.combining(c))
+
+
+def _tokens(text: str) -> list[str]:
+    """The words of `text` as written (any script; apostrophes kept inside words; digits spelled out)."""
+    text = _spell_digits(text.replace("\u2019", "'").replace("\u02bc", "'"))
+    return [w.strip("'") for w in re.findall(r"(?:[^\W_]|')+", text) if w.strip("'")]
+
+
 def spoken_words(text: str) -> list[str]:
-    """The words of English text as the dictionary would spell them (lower case; hyphens and punctuation
-    split words; digits spelled out), whether or not the dictionary has them."""
-    words = re.findall(r"[a-z0-9']+", _spell_digits(text.lower().replace("\u2019", "'")))
-    return [w.strip("'") for w in words if w.strip("'")]
+    """The words of English text as the dictionary would spell them (lower case, accents folded:
+    "café" is "cafe"; hyphens and punctuation split words; digits spelled out), whether or not the
+    dictionary has them."""
+    return [fold(w) for w in _tokens(text)]
 
 
 def transcript_words(text: str) -> list[str]:
-    """`spoken_words` of a transcript. Raises TranscriptError naming any word the dictionary lacks."""
-    words = spoken_words(text)
-    if not words:
+    """`spoken_words` of a transcript. Raises TranscriptError naming, as the user wrote them, the words the
+    dictionary lacks, and saying so when the text does not look like English at all."""
+    tokens = _tokens(text)
+    if not tokens:
         raise TranscriptError("the transcript has no words: type the line's text, or clear it to seal from the audio")
     known = cmu_dictionary()
-    unknown = sorted({w for w in words if w not in known})
-    if unknown:
-        raise TranscriptError(f"transcript words not in the English dictionary: {', '.join(unknown)}. Write them "
-                              "as they sound in dictionary words, or clear the transcript")
-    return words
+    words = [fold(w) for w in tokens]
+    unknown = sorted({t.lower() for t, w in zip(tokens, words) if w not in known})
+    if not unknown:
+        return words
+    shown = ", ".join(unknown[:12]) + (f" and {len(unknown) - 12} more" if len(unknown) > 12 else "")
+    n_unknown = sum(w not in known for w in words)
+    if n_unknown * 2 >= len(words) and len(words) >= 2:
+        raise TranscriptError(f"the transcript does not look like English: {n_unknown} of its {len(words)} words "
+                              f"are not in the English dictionary ({shown}). Transcripts seal English lines only: "
+                              "clear it to seal this line from the audio, which works in any language")
+    foreign = any(not w.isascii() for w in tokens)
+    raise TranscriptError(f"transcript words not in the English dictionary: {shown}. Write them as they sound in "
+                          "dictionary words, or clear the transcript" +
+                          (". If the line is not in English: transcripts seal English lines only; clear it to seal "
+                           "from the audio, which works in any language" if foreign else ""))
+
+
+MAX_WORDS_PER_SECOND = 8.0  # fast speech is 4-6 words/s; more means the text is not this line's
 
 
 def align_transcript(samples: np.ndarray, text: str) -> list[Segment]:
     """The phones of `text` force-aligned to 16 kHz mono speech, as (start_s, end_s, phone) in the project's
     names, pauses "pau". Raises TranscriptError when the text cannot be used or aligned to the audio."""
     words = transcript_words(text)
+    seconds = len(samples) / SAMPLE_RATE
+    if len(words) > MAX_WORDS_PER_SECOND * seconds + 4:
+        raise TranscriptError(f"the transcript has {len(words)} words for {seconds:.1f} s of audio, more than anyone "
+                              "says in that time: check that it is this line's text (or clear it)")
     if len(samples) > MAX_SECONDS * SAMPLE_RATE:
         raise TranscriptError(f"a transcript is aligned for a line of up to {MAX_SECONDS:.0f} s, and this audio "
                               f"is {len(samples) / SAMPLE_RATE:.0f} s: split it into lines, or clear the transcript")
