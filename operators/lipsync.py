@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import bpy
 
 from ..core.head import channels
+from ..core.runtime.files import article
 from ..core.runtime.lines import LINE_CHANNELS, line_curves
 from ..core.runtime.retime import curves_at_times
 from ..weights_io.bundle import BUNDLED, cached_bundle
@@ -51,7 +52,7 @@ def sound_strip(scene, name: str = ""):
             raise LookupError("No sound strip: add the dialogue line to the Video Sequencer and make it the "
                               "active strip (or name it in the operator's Strip field)")
     if strip.type != "SOUND":
-        raise LookupError(f"Strip '{strip.name}' is a {strip.type.lower()} strip, not a sound strip")
+        raise LookupError(f"Strip '{strip.name}' is {article(strip.type.lower())} strip, not a sound strip")
     return strip
 
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import bpy
 
 from ..core.head import channels
+from ..core.runtime.files import article
 from .keying import ChannelTarget
 
 
@@ -47,7 +48,7 @@ def character_from(settings, context) -> Character:
     """The head from the panel (or the active object), its tongue and armature (set, or found)."""
     head = settings.head or context.active_object
     if head is None or head.type != "MESH":
-        what = "nothing is selected" if head is None else f"'{head.name}' is a {head.type.lower()}"
+        what = "nothing is selected" if head is None else f"'{head.name}' is {article(head.type.lower())}"
         raise LookupError(f"No head to animate: {what}. Select the character's head mesh "
                           "(or add one with Add Template Head) and set it in the Voice2Face panel")
     rig = settings.rig or find_rig(head)
