@@ -17,6 +17,7 @@ SAMPLE_RATE = 16000
 MIN_SECONDS = 0.2
 MAX_SECONDS = 30 * 60.0
 SILENCE_PEAK = 10 ** (-60 / 20)  # -60 dBFS: below this there is nothing to lip-sync
+MAX_PEAK = 1000.0  # +60 dBFS: float files may clip past ±1 (and are clipped), but not by this much
 
 
 class AudioError(ValueError):
@@ -68,8 +69,12 @@ def validate(
     if not np.all(np.isfinite(samples)):
         raise AudioError(f"'{source}' contains NaN or infinite samples; the file is damaged. Re-export it.")
     _check_duration(samples.shape[0] / rate, source, max_seconds)
-    mean = samples.mean()
-    peak = float(max(samples.max() - mean, mean - samples.min()))  # max |x - mean| without a copy of x
+    lo, hi = float(samples.min()), float(samples.max())
+    if max(hi, -lo) > MAX_PEAK:
+        raise AudioError(f"'{source}' holds samples of magnitude {max(hi, -lo):.3g}, where speech is within ±1; "
+                         "the file is damaged. Re-export it.")
+    mean = float(samples.mean(dtype=np.float64))
+    peak = max(hi - mean, mean - lo)  # max |x - mean| without a copy of x
     if peak < SILENCE_PEAK:
         raise AudioError(
             f"'{source}' contains only silence (peak {_dbfs(peak)} dBFS). "
@@ -154,5 +159,5 @@ def _normalize(samples: np.ndarray, rate: int, source: str, max_seconds: float) 
         import librosa  # only needed here; keeps importing this module cheap
 
         mono = librosa.resample(mono, orig_sr=rate, target_sr=SAMPLE_RATE, res_type="soxr_hq")
-    mono = mono - mono.mean()
+    mono = mono - np.float32(mono.mean(dtype=np.float64))
     return np.clip(mono, -1.0, 1.0, out=mono).astype(np.float32, copy=False)  # in place: hour-long lines
