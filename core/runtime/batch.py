@@ -160,7 +160,8 @@ MANIFEST_ALIASES = {"id": "line_id", "line": "line_id", "path": "audio", "file":
 def _row_id(raw: str) -> str:
     """The line id of a row csv cannot parse: what comes before the first comma, if it looks like one."""
     head = raw.split(",", 1)[0].strip()
-    return head if check_line_id(head) is None and '"' not in head else ""
+    ok = check_line_id(head) is None and '"' not in head and head.lower() not in ("line_id", "id", "line")
+    return head if ok else ""
 
 
 def _manifest_line(row: list[str], columns: list[str], base: Path, where: str) -> tuple[Line | None, str | None]:
