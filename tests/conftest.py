@@ -20,6 +20,11 @@ import pytest  # noqa: E402
 @pytest.fixture
 def tiny_model():
     """A small, untrained model with the template head's real dimensions (for I/O tests, not quality)."""
+    return make_tiny_model()
+
+
+def make_tiny_model():
+    """`tiny_model` as a plain function, for module-scoped fixtures (one model, one bundle per module)."""
     import numpy as np
     import torch
     from voice2face.core.head import channels, rig, template_head

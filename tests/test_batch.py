@@ -45,6 +45,46 @@ def test_manifest_parsing_reports_bad_rows(tmp_path):
     assert [(ln.id, ln.target) for ln in lines] == [("l1", ""), ("l2", "Head")] and not problems
 
 
+def test_a_malformed_row_is_reported_and_the_rows_after_it_still_count(tmp_path):
+    m = tmp_path / "lines.csv"
+    # the fuzzer's find (bench/fuzz_loaders.py csv): a first row that looks like a header but is malformed
+    m.write_bytes(b'line_id,audio,target,preset,t\x00\x00# \x00intro_01,a.wav,,,"\nq1,a.wav\nq2,"b.wav\nq3,c.wav\n')
+    lines, problems = batch.parse_manifest(m)
+    assert [ln.id for ln in lines] == ["q1", "q3"]
+    assert [(p.where, p.line) for p in problems] == [("lines.csv:1", ""), ("lines.csv:3", "q2")]
+    assert all("malformed CSV row" in p.message for p in problems)
+
+
+def test_each_line_is_counted_once_and_a_cut_ledger_row_loses_nothing(tmp_path):
+    s = batch.Summary(total=3, done=["a", "b"], skipped=["c"])
+    s.fail(batch.Problem("b", "x", "not keyed"))
+    s.fail(batch.Problem("c", "y", "not keyed"))
+    assert (s.done, s.skipped, len(s.problems)) == (["a"], [], 2) and "1 generated, 0 skipped" in s.text()
+    ledger = batch.Ledger(tmp_path, "one")
+    ledger.dir.mkdir()
+    ledger.path.write_text('{"line": "a", "curves": "curves/a.json"}\n{"line": "cut sh')
+    ledger.add({"line": "b", "curves": "curves/b.json"})
+    assert set(batch.Ledger(tmp_path, "two").entries) == {"a", "b"}
+
+
+def test_read_curves_names_the_file_and_the_field(tmp_path):
+    doc = batch.curve_document("l1", 30, ["jawOpen", "mouthClose"], np.full((3, 2), 0.5), "/a.wav", 0.1, "m", "neutral")
+    path = tmp_path / "l1.json"
+    for edit, words in ((lambda d: d.pop("frame_count"), "field 'frame_count' is missing"),
+                        (lambda d: d.update(values=[[0.5, 0.5]] * 2), "field 'values' should be a list of 3 rows"),
+                        (lambda d: d.update(values=[[0.5, "x"]] * 3), "field 'values' row 0"),
+                        (lambda d: d.update(fps="30"), "field 'fps' should be a number"),
+                        (lambda d: d.update(version=2), "field 'version' is 2")):
+        bad = json.loads(batch.dumps_curves(doc))
+        edit(bad)
+        path.write_text(json.dumps(bad))
+        with pytest.raises(batch.CurveFileError, match=words) as err:
+            batch.read_curves(path)
+        assert str(path) in str(err.value)
+    path.write_bytes(batch.dumps_curves(doc))
+    assert batch.read_curves(path)["values"] == [[0.5, 0.5]] * 3
+
+
 def test_shards_cover_every_line_once():
     lines = [batch.Line(f"l{i}", Path(f"/a/{i}.wav")) for i in range(103)]
     for n in (1, 2, 7, 200):
