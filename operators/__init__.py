@@ -10,7 +10,15 @@ read from Actions), settings.py (the scene's properties), batch.py (the batch's 
 """
 import bpy
 
-from . import export_live_link, generate, generate_all, name_map, settings, style, template_head
+from . import (
+    export_live_link,
+    generate,
+    generate_all,
+    name_map,
+    settings,
+    style,
+    template_head,
+)
 
 CLASSES = (
     generate.VOICE2FACE_OT_generate_lipsync,
