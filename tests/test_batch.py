@@ -135,7 +135,8 @@ def test_chunked_inference_equals_unchunked(tiny_model, speech):
     np.testing.assert_allclose(chunked.tongue, whole.tongue, atol=1e-6, rtol=0)
     a, off_a = features.padded_bin_features(speech)
     b, off_b = features.padded_bin_features(speech, chunk=33)
-    assert off_a == off_b and np.array_equal(a, b)
+    assert off_a == off_b  # and the same features, up to float64 rounding (numpy's FFT sums per chunk)
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
 
 
 # --- the command ----------------------------------------------------------------------------------
