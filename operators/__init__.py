@@ -2,7 +2,7 @@
 
 The operators live in generate.py (Generate Lip Sync), template_head.py (Add Template Head), style.py
 (style references and presets), generate_all.py (Generate All) and export_live_link.py (File > Export >
-Live Link Face CSV). The other modules here are not operators but the Blender side of the core's data, kept here because they need bpy and core/ must not:
+Live Link Face CSV) and character.py (Fit to Character: landmarks, fit, export/import). The other modules here are not operators but the Blender side of the core's data, kept here because they need bpy and core/ must not:
 lipsync.py (one strip -> keys: the operator's body), keying.py (Actions, slots, bulk F-Curves),
 targets.py (which shape keys and bones receive which channel), sound.py (a strip's audio and frame
 times), blender_head.py (the template head built from core/head data), style_refs.py (reference clips
@@ -11,6 +11,7 @@ read from Actions), settings.py (the scene's properties), batch.py (the batch's 
 import bpy
 
 from . import (
+    character,
     export_live_link,
     generate,
     generate_all,
@@ -25,7 +26,7 @@ CLASSES = (
     template_head.VOICE2FACE_OT_add_template_head,
     generate_all.VOICE2FACE_OT_generate_all,
     export_live_link.VOICE2FACE_OT_export_live_link,
-) + style.CLASSES + name_map.CLASSES
+) + style.CLASSES + name_map.CLASSES + character.CLASSES
 
 
 def register() -> None:

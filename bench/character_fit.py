@@ -1,0 +1,319 @@
+"""Fit to Character on a real third-party avatar: the figures issue 24 asks for.
+
+    python bench/character_fit.py [--sheet out.png] [--quick]
+
+Imports /work/shared/heads/RPM_Template_Mesh_XR.glb with Blender's glTF importer (as a user
+would), fits it once with `voice2face.fit_character`, builds a viseme-only variant from its ARKit
+keys (15 Oculus visemes, ARKit keys removed) and fits that, fits the template head, then speaks
+the `real` eval set (pocketsphinx-testdata English) and samples/sample_line.wav through the
+bundled model and scores every head on the aligned phones with the inner-lip gap at its lip
+landmarks (signed, along the head's mouth-frame up axis; negative = the lips cross):
+
+- transcript typed: share of /p b m/ frames with |gap| <= 1 mm (vs the template head keyed by name);
+- default settings (phone recognizer seals): agreement of closed frames (gap <= 1 mm) with the
+  template head over speech frames;
+- worst crossing (mm), median gap on open vowels (mm), worst channel saturation (share of frames
+  at the far end of a control's range).
+Then renders a Workbench contact sheet (front + profile) of the fitted avatar on the sample line.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="v2f-bench-blender-"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import eval_sets  # noqa: E402  (links the checkout as `voice2face`)
+
+import bpy  # noqa: E402
+
+import voice2face  # noqa: E402
+from voice2face.core.head.channels import FACE_CHANNELS  # noqa: E402
+from voice2face.core.runtime import character_fit as cf  # noqa: E402
+from voice2face.core.runtime.inference import generate  # noqa: E402
+from voice2face.core.runtime.phones import BILABIALS, is_silence, normalize  # noqa: E402
+from voice2face.weights_io.bundle import BUNDLED, cached_bundle  # noqa: E402
+from voice2face.weights_io.presets import choose_style  # noqa: E402
+
+AVATAR = Path("/work/shared/heads/RPM_Template_Mesh_XR.glb")
+ROOT = Path(__file__).resolve().parents[1]
+OPEN_VOWELS = frozenset({"aa", "ae", "ah", "ao", "aw", "ay"})
+MEET_MM = 1.0
+# Oculus visemes as fixed mixes of ARKit keys (a common conversion; sil is the rest pose)
+VISEMES = {
+    "viseme_sil": {},
+    "viseme_PP": {"mouthPressLeft": 0.45, "mouthPressRight": 0.45, "mouthRollLower": 0.15, "mouthRollUpper": 0.1},
+    "viseme_FF": {"mouthRollLower": 0.6, "mouthUpperUpLeft": 0.2, "mouthUpperUpRight": 0.2, "jawOpen": 0.05},
+    "viseme_TH": {"jawOpen": 0.15, "mouthStretchLeft": 0.05, "mouthStretchRight": 0.05},
+    "viseme_DD": {"jawOpen": 0.2, "mouthStretchLeft": 0.15, "mouthStretchRight": 0.15},
+    "viseme_kk": {"jawOpen": 0.25, "mouthStretchLeft": 0.2, "mouthStretchRight": 0.2},
+    "viseme_CH": {"jawOpen": 0.15, "mouthFunnel": 0.5, "mouthPucker": 0.2},
+    "viseme_SS": {"jawOpen": 0.08, "mouthStretchLeft": 0.3, "mouthStretchRight": 0.3, "mouthSmileLeft": 0.15,
+                  "mouthSmileRight": 0.15},
+    "viseme_nn": {"jawOpen": 0.15, "mouthStretchLeft": 0.1, "mouthStretchRight": 0.1},
+    "viseme_RR": {"jawOpen": 0.15, "mouthPucker": 0.35, "mouthFunnel": 0.2},
+    "viseme_aa": {"jawOpen": 0.6},
+    "viseme_E": {"jawOpen": 0.35, "mouthSmileLeft": 0.3, "mouthSmileRight": 0.3, "mouthStretchLeft": 0.2,
+                 "mouthStretchRight": 0.2},
+    "viseme_I": {"jawOpen": 0.2, "mouthSmileLeft": 0.4, "mouthSmileRight": 0.4, "mouthStretchLeft": 0.3,
+                 "mouthStretchRight": 0.3},
+    "viseme_O": {"jawOpen": 0.4, "mouthFunnel": 0.6, "mouthPucker": 0.2},
+    "viseme_U": {"jawOpen": 0.15, "mouthPucker": 0.8, "mouthFunnel": 0.3},
+}
+
+
+# ------------------------------------------------------------------------------ scenes
+
+def fresh_scene():
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    if not hasattr(bpy.types.Scene, "voice2face"):
+        voice2face.register()
+
+
+def select_only(obj):
+    for o in bpy.context.view_layer.objects:
+        o.select_set(False)
+    obj.select_set(True)
+    bpy.context.view_layer.objects.active = obj
+
+
+def import_avatar() -> bpy.types.Object:
+    bpy.ops.import_scene.gltf(filepath=str(AVATAR))
+    return bpy.data.objects["Wolf3D_Head"]
+
+
+def make_viseme_only(head: bpy.types.Object) -> None:
+    """Replace the head's ARKit keys by 15 viseme keys, each a fixed mix of them."""
+    keys = head.data.shape_keys
+    n = len(head.data.vertices)
+
+    def co(kb):
+        a = np.empty(3 * n, np.float32)
+        kb.data.foreach_get("co", a)
+        return a.reshape(n, 3)
+
+    basis = co(keys.reference_key)
+    arkit = {kb.name: co(kb) - basis for kb in keys.key_blocks if kb != keys.reference_key}
+    for name, mix in VISEMES.items():
+        kb = head.shape_key_add(name=name, from_mix=False)
+        pos = basis + sum((w * arkit[k] for k, w in mix.items()), np.zeros_like(basis))
+        kb.data.foreach_set("co", pos.astype(np.float32).ravel())
+    for name in arkit:
+        head.shape_key_remove(keys.key_blocks[name])
+
+
+def fit_head(head) -> tuple[cf.CharacterFit, float]:
+    from voice2face.operators import character
+    select_only(head)
+    t0 = time.perf_counter()
+    res = bpy.ops.voice2face.fit_character()
+    seconds = time.perf_counter() - t0
+    assert res == {"FINISHED"}, res
+    return character.stored_fit(head), seconds
+
+
+# ------------------------------------------------------------------------------ lines
+
+def lines(quick: bool) -> list[dict]:
+    items = eval_sets.load("real")
+    out = [dict(id=it.id, samples=it.samples, phones=it.phones, text=it.text) for it in items]
+    doc = json.loads((ROOT / "samples" / "sample_line.json").read_text())
+    samples = eval_sets.audio.load_audio(ROOT / "samples" / "sample_line.wav")
+    out.append(dict(id="sample_line", samples=samples, text=doc["text"],
+                    phones=[(p["start"], p["end"], normalize(p["phone"])) for p in doc["phones"]]))
+    return out[:3] + out[-1:] if quick else out
+
+
+def frame_labels(phones, n: int) -> np.ndarray:
+    t = np.arange(n) / 30.0
+    lab = np.full(n, "pau", object)
+    for s, e, p in phones:
+        lab[(t >= s) & (t < e)] = p
+    return lab
+
+
+def template_curves(model, style, line, transcript: bool) -> np.ndarray:
+    curves = generate(model, line["samples"], style.z, "phones", line["text"] if transcript else None)
+    return np.asarray(style.face_output(curves), np.float64)
+
+
+# ------------------------------------------------------------------------------ scoring
+
+def saturation(values: np.ndarray, ranges: np.ndarray) -> float:
+    lo, hi = ranges[:, 0], ranges[:, 1]
+    far = np.where(np.abs(hi) >= np.abs(lo), hi, lo)
+    at = np.abs(values - far) <= 0.01 * np.abs(far - np.clip(0, lo, hi)).clip(1e-9)
+    return float(at.mean(0).max()) if len(values) else 0.0
+
+
+def score(name, gaps_t, gaps_d, gaps_t_tmpl, gaps_d_tmpl, labels, sats) -> dict:
+    lab = np.concatenate(labels)
+    gt, gd = np.concatenate(gaps_t), np.concatenate(gaps_d)
+    bil = np.isin(lab, list(BILABIALS))
+    speech = ~np.array([is_silence(p) for p in lab])
+    vow = np.isin(lab, list(OPEN_VOWELS))
+    closed_d = gd <= MEET_MM
+    closed_tmpl = np.concatenate(gaps_d_tmpl) <= MEET_MM
+    return dict(
+        head=name,
+        meet_bilabial=float((np.abs(gt[bil]) <= MEET_MM).mean()),
+        meet_bilabial_template=float((np.abs(np.concatenate(gaps_t_tmpl)[bil]) <= MEET_MM).mean()),
+        agree_default=float((closed_d[speech] == closed_tmpl[speech]).mean()),
+        worst_cross_mm=float(max(0.0, -gt.min(), -gd.min())),
+        open_vowel_median_mm=float(np.median(gd[vow])),
+        open_vowel_median_transcript_mm=float(np.median(gt[vow])),
+        saturation=float(max(sats)),
+        frames=int(len(lab)), bilabial_frames=int(bil.sum()), speech_frames=int(speech.sum()))
+
+
+def run_head(name, fit, model, style, all_lines, tmpl_cache) -> dict:
+    tc = cf.template_carrier()
+    gaps_t, gaps_d, gt_t, gt_d, labels, sats = [], [], [], [], [], []
+    for line in all_lines:
+        for transcript, dst, dst_t in ((True, gaps_t, gt_t), (False, gaps_d, gt_d)):
+            key = (line["id"], transcript)
+            if key not in tmpl_cache:
+                tmpl_cache[key] = template_curves(model, style, line, transcript)
+            face = tmpl_cache[key]
+            tmpl_gap = tc.gap_m(face) * 1000.0
+            dst_t.append(tmpl_gap)
+            if fit is None:  # the template head keyed by name: its own channel values
+                dst.append(tmpl_gap)
+                ranges = np.tile([0.0, 1.0], (face.shape[1], 1))
+                sats.append(saturation(face, ranges))
+            else:
+                ctrl = fit.controls_for_template(face)
+                dst.append(fit.gap_m(ctrl) * 1000.0)
+                sats.append(saturation(ctrl, fit.rig.ranges))
+        labels.append(frame_labels(line["phones"], len(gaps_t[-1])))
+    return score(name, gaps_t, gaps_d, gt_t, gt_d, labels, sats)
+
+
+# ------------------------------------------------------------------------------ contact sheet
+
+def contact_sheet(head, fit, model, style, line, out: Path) -> list[str]:
+    from PIL import Image, ImageDraw
+
+    from voice2face.operators import character
+    face = template_curves(model, style, line, True)
+    ctrl = fit.controls_for_template(face)
+    gap = fit.gap_m(ctrl) * 1000
+    lab = frame_labels(line["phones"], len(face))
+    picks = []
+    for s, e, p in line["phones"]:
+        f = int(round(0.5 * (s + e) * 30))
+        if p in BILABIALS and f < len(face):
+            picks.append((f, p))
+    picks = picks[:5]
+    vow = [int(round(0.5 * (s + e) * 30)) for s, e, p in line["phones"] if p in OPEN_VOWELS]
+    picks += [(f, lab[f]) for f in vow[:3] if f < len(face)]
+    picks.append((1, "silence"))
+    scene = bpy.context.scene
+    scene.render.engine = "BLENDER_WORKBENCH"
+    scene.display.shading.light = "STUDIO"
+    scene.display.shading.color_type = "MATERIAL"
+    scene.render.resolution_x = scene.render.resolution_y = 300
+    origin = np.array(head.matrix_world) @ np.append(fit.frame.origin, 1.0)  # mouth centre in world space (rest)
+    cam_data = bpy.data.cameras.new("sheet")
+    cam_data.lens = 85
+    cam = bpy.data.objects.new("sheet", cam_data)
+    scene.collection.objects.link(cam)
+    scene.camera = cam
+    objs = [head] + character.shared_key_objects(head, fit.rig.key_names)
+    tiles, captions = [], []
+    tmp = Path(tempfile.mkdtemp(prefix="v2f-sheet-"))
+    for f, p in picks:
+        for kb_obj in objs:
+            for kb in kb_obj.data.shape_keys.key_blocks:
+                kb.value = 0.0
+        for i, name in enumerate(fit.rig.key_names):
+            for kb_obj in objs:
+                kbs = kb_obj.data.shape_keys.key_blocks
+                if name in kbs:
+                    kbs[name].value = float(ctrl[f, i])
+        row = []
+        for view, (offset, rot) in (("front", ((0, -0.35, 0.0), (np.pi / 2, 0, 0))),
+                                    ("profile", ((0.35, 0.0, 0.0), (np.pi / 2, 0, np.pi / 2)))):
+            cam.location = (origin[:3] + np.array(offset)).tolist()
+            cam.rotation_euler = rot
+            path = tmp / f"{f}_{view}.png"
+            scene.render.filepath = str(path)
+            bpy.ops.render.render(write_still=True)
+            row.append(Image.open(path).convert("RGB"))
+        tiles.append(row)
+        captions.append(f"f{f} /{p}/ gap {gap[f]:+.1f} mm")
+    w, h = 300, 300
+    sheet = Image.new("RGB", (2 * w, (h + 18) * len(tiles)), "white")
+    draw = ImageDraw.Draw(sheet)
+    for r, (row, cap) in enumerate(zip(tiles, captions)):
+        for c, im in enumerate(row):
+            sheet.paste(im, (c * w, r * (h + 18) + 18))
+        draw.text((4, r * (h + 18) + 3), cap, fill="black")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    sheet.save(out)
+    return captions
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sheet", default=str(ROOT / "data" / "character_fit_sheet.png"))
+    ap.add_argument("--quick", action="store_true", help="3 real clips + the sample line")
+    args = ap.parse_args(argv)
+    model = cached_bundle(BUNDLED)
+    style = choose_style(model, "neutral")
+    all_lines = lines(args.quick)
+    cache, rows, fits = {}, [], []
+
+    fresh_scene()
+    rows.append(run_head("template head, keyed by name (today)", None, model, style, all_lines, cache))
+
+    bpy.ops.voice2face.add_template_head()
+    fit, sec = fit_head(bpy.context.scene.objects["V2F_Head"])
+    fits.append(("template head, fitted", fit, sec))
+    rows.append(run_head("template head, fitted", fit, model, style, all_lines, cache))
+
+    fresh_scene()
+    head = import_avatar()
+    fit, sec = fit_head(head)
+    fits.append(("RPM avatar (52 ARKit keys)", fit, sec))
+    rows.append(run_head("RPM avatar, fitted", fit, model, style, all_lines, cache))
+    captions = contact_sheet(head, fit, model, style, all_lines[-1], Path(args.sheet))
+
+    fresh_scene()
+    head = import_avatar()
+    make_viseme_only(head)
+    vfit, sec = fit_head(head)
+    fits.append(("RPM avatar, viseme-only (15 keys)", vfit, sec))
+    rows.append(run_head("RPM avatar viseme-only, fitted", vfit, model, style, all_lines, cache))
+
+    print(f"\nLines: {len(all_lines)} ({', '.join(x['id'] for x in all_lines)}); 30 fps frames scored")
+    print("\nFits (on this machine):")
+    for name, f, sec in fits:
+        r = f.report
+        print(f"  {name:36s} {sec:5.1f} s  {len(r.controls):2d} mouth controls, {r.samples} samples, sigma {r.sigma:g}, "
+              f"held-out {r.held_out_mm:.2f} mm (MLP alone {r.mlp_only_mm:.2f}), gap {r.held_out_gap_mm:.2f} mm, "
+              f"carried speech {r.transfer_mm:.2f} mm (gap {r.transfer_gap_mm:.2f} mm); mouth width "
+              f"{f.frame.scale * f.rig.unit_m * 1000:.1f} mm")
+    print("\n  head                                   meet p/b/m (transcript) [template]  agree closed (default)  "
+          "worst cross  open-vowel median (default / transcript)  worst saturation")
+    for r in rows:
+        print(f"  {r['head']:38s} {r['meet_bilabial']:6.3f} [{r['meet_bilabial_template']:.3f}]"
+              f"{'':18s}{r['agree_default']:6.3f}{'':16s}{r['worst_cross_mm']:5.2f} mm   "
+              f"{r['open_vowel_median_mm']:5.1f} / {r['open_vowel_median_transcript_mm']:5.1f} mm{'':22s}"
+              f"{r['saturation']:.3f}")
+    print(f"\n  frames {rows[0]['frames']}, /p b m/ frames {rows[0]['bilabial_frames']}, speech frames "
+          f"{rows[0]['speech_frames']}")
+    print(f"\nContact sheet {args.sheet}:")
+    for c in captions:
+        print(f"  {c}")
+
+
+if __name__ == "__main__":
+    main()
