@@ -37,7 +37,7 @@ import bpy  # noqa: E402
 import voice2face  # noqa: E402
 from voice2face.core.head.channels import FACE_CHANNELS  # noqa: E402
 from voice2face.core.runtime import character_fit as cf  # noqa: E402
-from voice2face.core.runtime.inference import generate  # noqa: E402
+from voice2face.core.runtime.lines import line_curves  # noqa: E402
 from voice2face.core.runtime.phones import BILABIALS, is_silence, normalize  # noqa: E402
 from voice2face.weights_io.bundle import BUNDLED, cached_bundle  # noqa: E402
 from voice2face.weights_io.presets import choose_style  # noqa: E402
@@ -109,7 +109,7 @@ def make_viseme_only(head: bpy.types.Object) -> None:
         head.shape_key_remove(keys.key_blocks[name])
 
 
-def fit_head(head) -> tuple[cf.CharacterFit, float]:
+def fit_head(head):
     from voice2face.operators import character
     select_only(head)
     t0 = time.perf_counter()
@@ -140,8 +140,9 @@ def frame_labels(phones, n: int) -> np.ndarray:
 
 
 def template_curves(model, style, line, transcript: bool) -> np.ndarray:
-    curves = generate(model, line["samples"], style.z, "phones", line["text"] if transcript else None)
-    return np.asarray(style.face_output(curves), np.float64)
+    """Template face channels as Generate Lip Sync makes them (the lead's use case, style applied)."""
+    values = line_curves(model, line["samples"], style, "phones", line["text"] if transcript else None)
+    return np.asarray(values[:, :len(FACE_CHANNELS)], np.float64)
 
 
 # ------------------------------------------------------------------------------ scoring

@@ -18,6 +18,7 @@ from ..core.runtime import name_map
 from ..core.runtime.batch import Line, Problem, read_curves
 from ..core.runtime.files import article
 from ..core.runtime.retime import curves_at_times
+from . import character as character_fit
 from . import keying, sound, targets
 from .blender_head import build_template_head
 
@@ -103,7 +104,7 @@ def build_blend(items: list[tuple[Line, Path]], out_blend: Path, scene_path: str
         if name not in resolved:
             try:
                 ch = character(scene, name, log)
-                plan = targets.plan_keys(ch)
+                plan = character_fit.plan_keys(bpy.context, ch)  # through its fit if the head has one
                 targets.use_euler_jaw(plan.targets)
                 for text in plan.report_lines():
                     log(text)

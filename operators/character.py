@@ -7,7 +7,10 @@ Everything that can fail runs before the scene is touched.
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import time
+from dataclasses import dataclass
 
 import bpy
 import numpy as np
@@ -15,9 +18,20 @@ from bpy.props import EnumProperty, IntProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from ..core.runtime import character_fit as cf
+from . import targets
 from .keying import ChannelTarget
 
+if TYPE_CHECKING:
+    from ..core.runtime.character_mesh2rig import CharacterFit
+
+def _m2r():
+    """The torch half, loaded on first use (the panel and landmark tools do not need torch)."""
+    from ..core.runtime import character_mesh2rig
+    return character_mesh2rig
+
+
 FIT_PROP = "voice2face_fit"          # the fitted solver (JSON + base64 safetensors) on the head object
+FIT_INFO_PROP = "voice2face_fit_info"  # one line for the panel (parsing the fit on every redraw is wasteful)
 FACE_BONE_MAX_SHARE = 0.4            # a bone that moves more of the head than this is the head or neck, not the face
 BONE_RANGE = 0.4                     # radians each way a face bone is sampled (a wide-open jaw turns ~0.35)
 _LANDMARK_ITEMS = [(n, n.replace("_", " ").title(), f"Vertex group '{n}'") for n in cf.LANDMARKS]
@@ -103,6 +117,7 @@ def gather_rig(context, head: bpy.types.Object) -> tuple[cf.RigModel, bpy.types.
     """The head's rig as a RigModel (object space), and its armature."""
     if head is None or head.type != "MESH":
         raise cf.CharacterFitError("Select the character's head mesh (or set it in the Voice2Face panel)")
+    context.view_layer.update()  # matrix_world is stale after a script moves or scales an object
     arm = find_armature(head)
     basis, names, deltas, ranges = _key_data(head)
     bnames, piv, axes, w = _bone_data(head, arm)
@@ -152,14 +167,14 @@ def shared_key_objects(head: bpy.types.Object, key_names: list[str]) -> list[bpy
 
 # ------------------------------------------------------------------------------ storing the fit
 
-def stored_fit(head: bpy.types.Object) -> cf.CharacterFit | None:
+def stored_fit(head: bpy.types.Object) -> CharacterFit | None:
     """The fit stored on the head, or None; CharacterFileError if the property is damaged."""
     from ..weights_io.character import from_bytes
     text = head.get(FIT_PROP) if head is not None else None
     return None if not text else from_bytes(str(text), f"'{head.name}'['{FIT_PROP}']")
 
 
-def check_current(context, head: bpy.types.Object, fit: cf.CharacterFit) -> None:
+def check_current(context, head: bpy.types.Object, fit: CharacterFit) -> None:
     """LookupError if the rig changed since the fit (keys, bones or their shapes)."""
     rig, _ = gather_rig(context, head)
     if cf.rig_fingerprint(rig) != fit.fingerprint:
@@ -174,15 +189,16 @@ def write_landmarks(head: bpy.types.Object, vertices: dict[str, np.ndarray]) -> 
         g.add([int(i) for i in idx], 1.0, "REPLACE")
 
 
-def store_fit(head: bpy.types.Object, fit: cf.CharacterFit) -> None:
+def store_fit(head: bpy.types.Object, fit: CharacterFit) -> None:
     from ..weights_io.character import to_bytes
     write_landmarks(head, fit.landmark_vertices)
     head[FIT_PROP] = to_bytes(fit)
+    head[FIT_INFO_PROP] = fit.report.summary() if fit.report is not None else "fitted"
 
 
 # ------------------------------------------------------------------------------ keying through the fit
 
-def fitted_targets(head: bpy.types.Object, fit: cf.CharacterFit, arm: bpy.types.Object | None) -> list[ChannelTarget]:
+def fitted_targets(head: bpy.types.Object, fit: CharacterFit, arm: bpy.types.Object | None) -> list[ChannelTarget]:
     """One target per fitted control: shape keys on the head and on meshes sharing the key, bones' X rotation."""
     esc = bpy.utils.escape_identifier
     out = []
@@ -194,33 +210,97 @@ def fitted_targets(head: bpy.types.Object, fit: cf.CharacterFit, arm: bpy.types.
                 out.append(ChannelTarget(f"key:{name}", keys, f'key_blocks["{esc(name)}"].value'))
     for name in fit.rig.bone_names:
         if arm is not None and name in arm.pose.bones:
-            arm.pose.bones[name].rotation_mode = "XYZ"
-            out.append(ChannelTarget(f"bone:{name}", arm, f'pose.bones["{esc(name)}"].rotation_euler', 0, 1.0, name))
+            out.append(ChannelTarget(f"bone:{name}", arm, f'pose.bones["{esc(name)}"].rotation_euler', 0, 1.0, name,
+                                     name))
     return out
 
 
-def retarget(context, head: bpy.types.Object, chans: list[ChannelTarget], values: dict[str, np.ndarray]):
-    """Generate's one call: with a fit on the head, replace its face targets by the fit's controls.
+@dataclass
+class FittedPlan(targets.KeyPlan):
+    """A KeyPlan that keys the head's face through its fit: the fitted controls (shape keys on the
+    head and the meshes sharing them, face bones) from the character's Mesh2Rig; the tongue rows as
+    the by-name plan has them."""
 
-    `values` holds template channel curves by name (at the scene's frames). Without a fit, returns
-    (chans, values) unchanged; with one, the head's face controls come from the character's
-    Mesh2Rig, the tongue targets stay as they were. Raises LookupError if the rig changed.
+    fit: "CharacterFit | None" = None
+
+    @property
+    def n_channels(self) -> int:
+        return self.fit.rig.n_controls + len({r.channel for r in self.rows})
+
+    def values(self, by_channel: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        from ..core.head.channels import FACE_CHANNELS
+        from ..core.runtime import name_map
+        out = name_map.control_values(self.rows, by_channel, self.bounds) if self.rows else {}
+        face = np.stack([np.asarray(by_channel[c], np.float64) for c in FACE_CHANNELS], 1)
+        controls = self.fit.controls_for_template(face)
+        out.update({n: controls[:, i].astype(np.float32) for i, n in enumerate(self.fit.rig.control_names)})
+        return out
+
+    def report_lines(self, width: int = targets.REPORT_WIDTH) -> list[str]:
+        names = [n.split(":", 1)[1] for n in self.fit.rig.control_names]
+        lines = [f"Head '{self.character.head.name}': {self.source}; keyed on "
+                 f"{', '.join(o.name for o in self.meshes) or 'no mesh'}",
+                 f"  through its fit ({len(names)}): " + ", ".join(names),
+                 f"  tongue by name ({len(self.rows)}): " + (", ".join(r.channel for r in self.rows) or "none"),
+                 f"  missing ({len(self.missing)}): " + (", ".join(self.missing) or "none")]
+        return [part for line in lines for part in targets._wrap(line, width)]
+
+
+class Fitted:
+    """A head with a current fit."""
+
+    def __init__(self, head: bpy.types.Object, fit: "CharacterFit"):
+        self.head, self.fit = head, fit
+
+    def plan(self, ch: targets.Character) -> FittedPlan:
+        from ..core.head.channels import FACE_CHANNELS, TONGUE_CHANNELS
+        try:
+            base = targets.plan_keys(ch)
+        except LookupError:  # no channel by name: only the fit keys it
+            base = None
+        rows = [r for r in base.rows if r.channel in TONGUE_CHANNELS] if base else []
+        tongue_controls = {r.control for r in rows} - set(self.fit.rig.key_names)
+        fitted = fitted_targets(self.head, self.fit, find_armature(self.head))
+        tongue = [t for t in base.targets if t.channel in tongue_controls] if base else []
+        owners = dict(base.owners) if base else {}
+        for t in fitted:
+            owners.setdefault(t.idb.as_pointer(), t.idb.name)
+        idbs = {t.idb.as_pointer() for t in fitted + tongue}
+        meshes = [o for o in bpy.data.objects if o.type == "MESH" and o.data.shape_keys is not None
+                  and o.data.shape_keys.as_pointer() in idbs]
+        meshes.sort(key=lambda o: o != self.head)
+        keyed = {r.channel for r in rows} | set(FACE_CHANNELS)
+        return FittedPlan(ch, "fitted to this head (Fit to Character)", [r for r in rows if r.control in tongue_controls],
+                          fitted + tongue, dict(base.bounds) if base else {},
+                          [c for c in FACE_CHANNELS + TONGUE_CHANNELS if c not in keyed], meshes, False, owners,
+                          fit=self.fit)
+
+
+def plan_keys(context, ch: targets.Character) -> targets.KeyPlan:
+    """How Generate (and the batch's .blend) key the character: through its fit when the head has
+    a current one, else `targets.plan_keys` (by name or its Name Map), as without a fit.
+    LookupError if the fit is stale (the rig changed) or damaged: refit, or Clear Fit."""
+    fitted = fitted_character(context, ch.head)
+    return targets.plan_keys(ch) if fitted is None else fitted.plan(ch)
+
+
+def fitted_character(context, head: bpy.types.Object | None) -> Fitted | None:
+    """The head's fit if it has one (None: key by name, as without this feature).
+
+    LookupError if the rig changed since the fit, or the stored fit is damaged: refit (or Clear Fit).
     """
-    from ..core.head.channels import FACE_CHANNELS
-    fit = stored_fit(head)
-    if fit is None:
-        return chans, values
-    check_current(context, head, fit)
-    face = np.stack([values[c] for c in FACE_CHANNELS], 1)
-    controls = fit.controls_for_template(face)
-    new_values = dict(values)
-    new_values.update({name: controls[:, i].astype(np.float32) for i, name in enumerate(fit.rig.control_names)})
-    face_set = set(FACE_CHANNELS)
-    keep = [t for t in chans if t.channel not in face_set]
-    fitted = fitted_targets(head, fit, find_armature(head))
-    taken = {(t.idb.as_pointer(), t.data_path, t.index) for t in fitted}
-    keep = [t for t in keep if (t.idb.as_pointer(), t.data_path, t.index) not in taken]
-    return fitted + keep, new_values
+    from ..weights_io.character import CharacterFileError
+    if head is None or FIT_PROP not in head:
+        return None
+    try:
+        fit = stored_fit(head)
+    except CharacterFileError as err:
+        raise LookupError(f"{err}: click Fit Character again (or Clear Fit)") from err
+    try:
+        check_current(context, head, fit)
+    except cf.CharacterFitError as err:
+        raise LookupError(str(err)) from err
+    return Fitted(head, fit)
 
 
 # ------------------------------------------------------------------------------ operators
@@ -260,8 +340,17 @@ class VOICE2FACE_OT_fit_character(bpy.types.Operator):
         self._t0 = time.perf_counter()
         self._head_obj = _head(context)
         rig, _ = gather_rig(context, self._head_obj)
-        lm = landmarks_for(rig, self._head_obj)
-        self._fitter = cf.CharacterFitter(rig, lm, self.samples, epochs=self.epochs)
+        try:
+            lm = landmarks_for(rig, self._head_obj)
+            self._fitter = _m2r().CharacterFitter(rig, lm, self.samples, epochs=self.epochs)
+        except cf.CharacterFitError as err:
+            if "cannot open the mouth" in str(err):
+                raise
+            names = ", ".join(n.split(":", 1)[1] for n in rig.control_names[:6])
+            raise cf.CharacterFitError(
+                f"'{self._head_obj.name}'s rig cannot open the mouth: none of its controls ({names}"
+                f"{'…' if rig.n_controls > 6 else ''}) parts the lips as a jaw does ({err}). Add a jawOpen shape key "
+                "or a jaw bone; if the head has one, set the lip landmarks by hand (Set Landmark)") from err
 
     def _finish(self, context, cancelled: bool):
         if cancelled:
@@ -407,7 +496,10 @@ class VOICE2FACE_OT_clear_fit(bpy.types.Operator):
         return context.active_object is not None and FIT_PROP in context.active_object
 
     def execute(self, context):
-        del context.active_object[FIT_PROP]
+        obj = context.active_object
+        for prop in (FIT_PROP, FIT_INFO_PROP):
+            if prop in obj:
+                del obj[prop]
         self.report({"INFO"}, f"Removed the fit from '{context.active_object.name}'")
         return {"FINISHED"}
 

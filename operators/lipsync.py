@@ -18,6 +18,7 @@ from ..core.runtime.lines import LINE_CHANNELS, line_curves
 from ..core.runtime.retime import curves_at_times
 from ..weights_io.bundle import BUNDLED, cached_bundle
 from ..weights_io.presets import choose_style
+from . import character as character_fit
 from . import keying, sound, targets
 
 
@@ -89,7 +90,7 @@ def gather(context, strip_name: str = "") -> LineJob:
     scene, settings = context.scene, context.scene.voice2face
     strip = sound_strip(scene, strip_name)
     character = targets.character_from(settings, context)
-    plan = targets.plan_keys(character)
+    plan = character_fit.plan_keys(context, character)  # by name (or its Name Map) unless the head is fitted
     samples = sound.strip_samples(strip)
     model = cached_bundle(settings.bundle_dir or BUNDLED)
     style = scene_style(settings, model)

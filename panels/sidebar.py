@@ -206,3 +206,40 @@ class VOICE2FACE_PT_generate_all(bpy.types.Panel):
         layout.prop(gen, "placement", expand=True)
         layout.prop(gen, "skip_done")
         layout.operator("voice2face.generate_all", icon="SEQ_STRIP_DUPLICATE")
+
+
+class VOICE2FACE_PT_character(bpy.types.Panel):
+    """Fit to Character: landmarks and the head's own Mesh2Rig (operators/character.py)."""
+
+    bl_label = "Character"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Voice2Face"
+    bl_parent_id = "VOICE2FACE_PT_main"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        from ..operators.character import FIT_INFO_PROP, FIT_PROP
+        from ..core.runtime.character_fit import LANDMARKS
+        layout = self.layout
+        head = context.scene.voice2face.head or context.active_object
+        if head is None or head.type != "MESH":
+            layout.label(text="Select the character's head mesh", icon="INFO")
+            return
+        box = layout.box().column(align=True)
+        if FIT_PROP in head:
+            box.label(text=f"{head.name}: fitted", icon="CHECKMARK")
+            box.label(text=str(head.get(FIT_INFO_PROP, "")))
+        else:
+            box.label(text=f"{head.name}: keyed by name (not fitted)", icon="INFO")
+        have = [n for n in LANDMARKS if n in head.vertex_groups]
+        box.label(text=f"Landmarks: {len(have)} of {len(LANDMARKS)} set", icon="GROUP_VERTEX")
+        row = layout.row(align=True)
+        row.operator("voice2face.detect_landmarks", icon="VIEWZOOM")
+        row.operator_menu_enum("voice2face.set_landmark", "landmark", text="Set Landmark…")
+        layout.operator("voice2face.fit_character", text="Refit Character" if FIT_PROP in head else "Fit Character",
+                        icon="MOD_SHRINKWRAP")
+        row = layout.row(align=True)
+        row.operator("voice2face.export_fit", icon="EXPORT")
+        row.operator("voice2face.import_fit", icon="IMPORT")
+        row.operator("voice2face.clear_fit", icon="X")

@@ -19,15 +19,8 @@ from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
-from ..core.runtime.character_fit import (
-    LANDMARKS,
-    CharacterFit,
-    CharacterMesh2Rig,
-    FitReport,
-    Landmarks,
-    MouthFrame,
-    RigModel,
-)
+from ..core.runtime.character_fit import LANDMARKS, Landmarks, MouthFrame, RigModel
+from ..core.runtime.character_mesh2rig import CharacterFit, CharacterMesh2Rig, FitReport
 
 FORMAT = "voice2face-character-fit"
 FORMAT_VERSION = 1

@@ -10,7 +10,7 @@ keying by name crosses its lips. Instead the motion is carried through mesh spac
    forward, unit = mouth width): template landmark motion, expressed in the template's frame, is
    the same vector of numbers on the character (`features`), inner-lip gaps included, so lips
    that meet on the template meet on the character;
-3. the character's Mesh2Rig (paper 3.2): random sparse control vectors of *its* rig -> evaluated
+3. the character's Mesh2Rig (paper 3.2, `character_mesh2rig`): random sparse control vectors of *its* rig -> evaluated
    landmarks -> an MLP from landmark features to controls, trained with input noise sigma and a
    mesh-space loss through the differentiable rig (`fit_character`), then a few bounded
    least-squares steps per frame (`CharacterFit.solve`) that make the lip gaps exact.
@@ -23,10 +23,8 @@ from __future__ import annotations
 import hashlib
 import time
 from dataclasses import dataclass, field, replace
-from typing import Callable
 
 import numpy as np
-import torch
 
 LANDMARKS: tuple[str, ...] = (
     "lip_upper_center", "lip_lower_center", "lip_corner_left", "lip_corner_right",
@@ -38,7 +36,7 @@ GAP_PAIRS: tuple[tuple[str, str], ...] = (
     ("lip_upper_left", "lip_lower_left"),
     ("lip_upper_right", "lip_lower_right"),
 )
-GAP_WEIGHT = (40.0, 10.0, 10.0)  # the centre gap decides "lips meet": weigh it far above the rest
+GAP_WEIGHT = (400.0, 40.0, 40.0)  # the centre gap decides "lips meet": weigh it far above the rest
 MOUTH_MOTION = 0.02  # a control that moves no landmark by 2% of the mouth width is not a mouth control
 OPENER_NAMES = ("jawopen", "jaw_open", "jaw open", "mouthopen", "mouth_open", "viseme_aa", "aa", "jaw")
 
@@ -123,28 +121,6 @@ class RigModel:
             pts[:, moving] += w[moving, None] * (turned - pts[:, moving])
         return pts
 
-    def torch_evaluator(self) -> Callable[[torch.Tensor], torch.Tensor]:
-        """The same function in torch (float32), differentiable in the values: (N, C) -> (N, V, 3)."""
-        basis = torch.as_tensor(self.basis, dtype=torch.float32)
-        deltas = torch.as_tensor(self.deltas.reshape(len(self.key_names), -1), dtype=torch.float32)
-        nk, nv = len(self.key_names), len(self.basis)
-        bones = [(torch.as_tensor(self.bone_axis[j] / np.linalg.norm(self.bone_axis[j]), dtype=torch.float32),
-                  torch.as_tensor(self.bone_pivot[j], dtype=torch.float32),
-                  torch.as_tensor(self.bone_weights[:, j], dtype=torch.float32)[:, None])
-                 for j in range(len(self.bone_names))]
-
-        def evaluate(values: torch.Tensor) -> torch.Tensor:
-            pts = basis[None] + (values[:, :nk] @ deltas).reshape(-1, nv, 3)
-            for j, (axis, pivot, w) in enumerate(bones):
-                ang = values[:, nk + j][:, None, None]
-                rel = pts - pivot
-                cross = torch.cross(axis.expand_as(rel), rel, dim=-1)
-                dot = (rel * axis).sum(-1, keepdim=True)
-                turned = rel * torch.cos(ang) + cross * torch.sin(ang) + axis * dot * (1 - torch.cos(ang))
-                pts = pts + w * (turned + pivot - pts)
-            return pts
-        return evaluate
-
 
 def _rotations(axis: np.ndarray, angles: np.ndarray) -> np.ndarray:
     """Rodrigues: (N, 3, 3) rotations by `angles` about the unit `axis` (right-handed)."""
@@ -195,14 +171,16 @@ def _control_motion(rig: RigModel, c: int, amount: float = 1.0) -> np.ndarray:
 
 
 def find_opener(rig: RigModel) -> int:
-    """The control that opens the jaw: by name where one says so, else the one moving the face most."""
+    """The control that opens the jaw: by name where one says so, else the one moving the face most in total."""
     names = [n.split(":", 1)[1].lower() for n in rig.control_names]
     for want in OPENER_NAMES:
         for i, n in enumerate(names):
             if n == want or (len(want) > 3 and want in n.replace(" ", "")):
                 if np.abs(_control_motion(rig, i)).max() > 0:
                     return i
-    motion = [np.linalg.norm(_control_motion(rig, i), axis=1).max() for i in range(rig.n_controls)]
+    # the jaw carries a whole region (chin, lower lip, cheeks): the most motion in total, where a
+    # lip closer or a smile moves more at one point perhaps, but far fewer vertices
+    motion = [np.linalg.norm(_control_motion(rig, i), axis=1).sum() for i in range(rig.n_controls)]
     if not motion or max(motion) <= 0:
         raise CharacterFitError("the head's rig moves nothing: it has no shape keys or face bones that change it")
     return int(np.argmax(motion))
@@ -238,8 +216,12 @@ def detect_landmarks(rig: RigModel, opener: int | None = None) -> Landmarks:
         j = dd.argmin(1)
         near[lo:lo + 512], dist[lo:lo + 512] = up_idx[j], dd[np.arange(len(chunk)), j]
     sep = np.linalg.norm(d[low_idx] - d[near], axis=1)
-    tear = sep / (dist + 0.02 * top)            # how sharply the opener tears the surface there
-    keep = tear >= 0.5 * tear.max()
+    # how sharply the opener tears the surface there: relative motion over rest distance, both
+    # scale-free (motion over the largest motion, distance over the moving region's size), so a
+    # small and a large opening, or a jaw bone and its baked shape key, find the same line
+    size = float(np.ptp(b[low_idx], axis=0).max()) or 1.0
+    tear = (sep / top) / (dist / size + 0.004)
+    keep = tear >= 0.3 * tear.max()
     lower, upper = low_idx[keep], near[keep]
     mid = 0.5 * (b[lower] + b[upper])
     w = tear[keep]
@@ -260,7 +242,8 @@ def detect_landmarks(rig: RigModel, opener: int | None = None) -> Landmarks:
     found["lip_corner_left"] = np.array(sorted({int(lower[i_l]), int(upper[i_l])}))
     found["lip_corner_right"] = np.array(sorted({int(lower[i_r]), int(upper[i_r])}))
     c = 0.5 * (x[i_l] + x[i_r])
-    near_mid = np.abs(x - c) <= max(0.04 * (x[i_l] - x[i_r]), np.abs(x - c).min())
+    off_mid = np.abs(x - c)
+    near_mid = off_mid <= off_mid.min() + 0.01 * (x[i_l] - x[i_r])  # the pairs on the mid-line; the sharpest
     i_c = int(np.argmax(np.where(near_mid, w, -np.inf)))
     found["lip_upper_center"] = np.array([int(upper[i_c])])
     found["lip_lower_center"] = np.array([int(lower[i_c])])
@@ -504,277 +487,6 @@ def close_some(rig: RigModel, lm: Landmarks, frame: MouthFrame, vals: np.ndarray
     return out
 
 
-# ------------------------------------------------------------------------------ the character's Mesh2Rig
-
-class CharacterMesh2Rig(torch.nn.Module):
-    """MLP with two hidden layers (paper 3.2): normalized landmark features -> controls in their ranges."""
-
-    def __init__(self, n_in: int, n_out: int, hidden: int = 192):
-        super().__init__()
-        self.net = torch.nn.Sequential(torch.nn.Linear(n_in, hidden), torch.nn.SiLU(),
-                                       torch.nn.Linear(hidden, hidden), torch.nn.SiLU(),
-                                       torch.nn.Linear(hidden, n_out))
-        self.register_buffer("mean", torch.zeros(n_in))
-        self.register_buffer("std", torch.ones(n_in))
-        self.register_buffer("lo", torch.zeros(n_out))
-        self.register_buffer("hi", torch.ones(n_out))
-
-    def forward(self, feats: torch.Tensor, noise: float = 0.0) -> torch.Tensor:
-        x = (feats - self.mean) / self.std
-        if noise > 0:
-            x = x + noise * torch.randn_like(x)
-        u = self.net(x).clamp(0.0, 1.0)
-        return self.lo + u * (self.hi - self.lo)
-
-
-@dataclass
-class FitReport:
-    samples: int
-    sigma: float
-    seconds: float
-    controls: list[str]
-    held_out_mm: float          # mean landmark error on held-out rig samples (MLP + solve), millimetres
-    held_out_max_mm: float
-    held_out_gap_mm: float      # mean |centre gap error| on held-out samples
-    mlp_only_mm: float          # the same without the per-frame solve
-    transfer_mm: float          # mean landmark error on template speech motion carried over (not all representable)
-    transfer_gap_mm: float
-
-    def summary(self) -> str:
-        return (f"{len(self.controls)} controls, {self.samples} samples, sigma {self.sigma:g}, "
-                f"held-out error {self.held_out_mm:.2f} mm (max {self.held_out_max_mm:.2f}, lip gap "
-                f"{self.held_out_gap_mm:.2f} mm), {self.seconds:.1f} s")
-
-
-@dataclass
-class CharacterFit:
-    """A fitted character: its rig on the landmarks, frame, Mesh2Rig and what it was fitted on."""
-
-    rig: RigModel               # mouth controls only, landmark vertices only
-    landmarks: Landmarks        # indices into rig's vertices
-    landmark_vertices: dict[str, np.ndarray]   # indices into the head mesh (what is stored as groups)
-    frame: MouthFrame
-    rest: np.ndarray            # (L, 3)
-    net: CharacterMesh2Rig
-    fingerprint: str
-    report: FitReport | None = None
-    solve_steps: int = 60
-    solve_prior: float = 0.05
-
-    def predict(self, feats: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            return self.net(torch.as_tensor(np.asarray(feats), dtype=torch.float32)).double().numpy()
-
-    def solve(self, feats: np.ndarray, steps: int | None = None) -> np.ndarray:
-        """Controls for (N, F) target features: Mesh2Rig, then bounded least squares in mesh space.
-
-        The MLP picks a natural mix of controls; `steps` projected Gauss-Newton-like (Adam) steps
-        then pull the weighted landmark and lip-gap error down, keeping close to the MLP's mix
-        (prior weight `solve_prior`), so gaps the rig can make are made exactly.
-        """
-        init = self.predict(feats)
-        n_steps = self.solve_steps if steps is None else steps
-        if n_steps <= 0 or not len(init):
-            return init
-        with _one_thread():
-            return _refine(self, np.asarray(feats, np.float64), init, n_steps)
-
-    def carry(self, template_feats: np.ndarray) -> np.ndarray:
-        """Template features -> this head's target features.
-
-        Offsets and gaps are in mouth widths, so they carry as they are; but the two heads' lips
-        rest at different gaps, so offsets alone would cross (or part) this head's lips where the
-        template's meet. The vertical offsets of each gap pair are moved, half each, so that the
-        pair's gap is the template's: the gap decides, the offsets agree with it.
-        """
-        f = np.array(template_feats, np.float64)
-        rest_gap = lip_gaps(self.rest[None], self.frame)[0]
-        idx = {n: i for i, n in enumerate(LANDMARKS)}
-        up = 1  # offsets are in the frame's axes: (left, up, forward) per landmark
-        for k, (u, lo) in enumerate(GAP_PAIRS):
-            cu, cl = 3 * idx[u] + up, 3 * idx[lo] + up
-            implied = rest_gap[k] + f[:, cu] - f[:, cl]
-            g = 3 * len(LANDMARKS) + k
-            f[:, g] = np.maximum(f[:, g], 0.0)  # lips meet at most: a template that presses them through is not copied
-            fix = f[:, g] - implied
-            f[:, cu] += 0.5 * fix
-            f[:, cl] -= 0.5 * fix
-        return f
-
-    def controls_for_template(self, face_values: np.ndarray, steps: int | None = None) -> np.ndarray:
-        """Template rig channel values (N, FACE_CHANNELS) -> this character's control values (N, C)."""
-        return self.solve(self.carry(template_carrier().features(face_values)), steps)
-
-    def points(self, controls: np.ndarray) -> np.ndarray:
-        return self.landmarks.points(self.rig.evaluate(controls))
-
-    def gap_m(self, controls: np.ndarray) -> np.ndarray:
-        """Centre inner-lip gap in metres (the head's real scale) per row of controls."""
-        return lip_gaps(self.points(controls), self.frame)[:, 0] * self.frame.scale * self.rig.unit_m
-
-
-def _refine(fit: CharacterFit, target: np.ndarray, init: np.ndarray, steps: int) -> np.ndarray:
-    evaluate = fit.rig.torch_evaluator()
-    lm_idx = [torch.as_tensor(fit.landmarks.vertices[n]) for n in LANDMARKS]
-    axes = torch.as_tensor(fit.frame.axes, dtype=torch.float32)
-    rest = torch.as_tensor(fit.rest, dtype=torch.float32)
-    scale = float(fit.frame.scale)
-    w = torch.as_tensor(feature_weights(), dtype=torch.float32).sqrt()
-    tgt = torch.as_tensor(target, dtype=torch.float32)
-    ranges = torch.as_tensor(fit.rig.ranges, dtype=torch.float32)
-    span = (ranges[:, 1] - ranges[:, 0]).clamp_min(1e-6)
-    x0 = torch.as_tensor(init, dtype=torch.float32)
-    x = x0.clone().requires_grad_(True)
-    opt = _Adam([x], lr=0.02 * float(span.mean()))
-    for _ in range(steps):
-        f = _torch_features(evaluate(x), lm_idx, rest, axes, scale)
-        per_frame = (((f - tgt) * w) ** 2).sum(1) + fit.solve_prior * 1e-3 * (((x - x0) / span) ** 2).sum(1)
-        x.grad = None
-        per_frame.sum().backward()  # frames are independent: each gets its own gradient
-        opt.step()
-        with torch.no_grad():
-            x.copy_(torch.maximum(torch.minimum(x, ranges[:, 1]), ranges[:, 0]))
-    return x.detach().double().numpy()
-
-
-class _Adam:
-    """Adam (Kingma and Ba), enough for these small problems without importing torch.optim
-    (whose first use pulls in torch._dynamo: about 6 s inside Blender)."""
-
-    def __init__(self, params, lr: float, betas=(0.9, 0.999), eps: float = 1e-8):
-        self.params, self.lr, self.betas, self.eps, self.t = list(params), lr, betas, eps, 0
-        self.m = [torch.zeros_like(p) for p in self.params]
-        self.v = [torch.zeros_like(p) for p in self.params]
-
-    @torch.no_grad()
-    def step(self) -> None:
-        self.t += 1
-        b1, b2 = self.betas
-        for p, m, v in zip(self.params, self.m, self.v):
-            if p.grad is None:
-                continue
-            m.mul_(b1).add_(p.grad, alpha=1 - b1)
-            v.mul_(b2).addcmul_(p.grad, p.grad, value=1 - b2)
-            step = self.lr * (1 - b2 ** self.t) ** 0.5 / (1 - b1 ** self.t)
-            p.addcdiv_(m, v.sqrt().add_(self.eps), value=-step)
-
-    def zero_grad(self) -> None:
-        for p in self.params:
-            p.grad = None
-
-
-def _torch_features(pts: torch.Tensor, lm_idx, rest, axes, scale) -> torch.Tensor:
-    p = torch.stack([pts[:, i].mean(1) for i in lm_idx], 1)            # (N, L, 3)
-    off = ((p - rest) @ axes.T / scale).reshape(len(p), -1)
-    pos = {n: i for i, n in enumerate(LANDMARKS)}
-    gaps = torch.stack([((p[:, pos[u]] - p[:, pos[lo]]) @ axes[1]) / scale for u, lo in GAP_PAIRS], 1)
-    return torch.cat([off, gaps], 1)
-
-
-def fit_character(rig: RigModel, landmarks: Landmarks, n_samples: int = 24000, sigma: float = 0.05,
-                  epochs: int = 40, seed: int = 0, progress: Callable[[float], bool] | None = None) -> "CharacterFit":
-    """Train this character's Mesh2Rig on samples of its rig (paper 3.2, with input noise `sigma`).
-
-    `rig` is the whole head (all vertices, all controls); `landmarks` index its vertices.
-    `progress(fraction)` is called after every epoch; returning False cancels (CharacterFitError).
-    Refuses a rig that cannot open the lips (CharacterFitError).
-    """
-    fitter = CharacterFitter(rig, landmarks, n_samples, sigma, epochs, seed)
-    while not fitter.done:
-        fitter.step()
-        if progress is not None and progress(fitter.steps_done / fitter.steps_total) is False:
-            raise CharacterFitError("Fit to Character was cancelled; the head is unchanged")
-    return fitter.result()
-
-
-class _one_thread:
-    """Small tensors run fastest on one thread; more threads spin against each other (measured
-    5.5 ms vs 35 ms per training step on a loaded 2-core machine)."""
-
-    def __enter__(self):
-        self.n = torch.get_num_threads()
-        torch.set_num_threads(1)
-
-    def __exit__(self, *exc):
-        torch.set_num_threads(self.n)
-
-
-class CharacterFitter:
-    """The fit in steps (one epoch each), so a UI can show progress and cancel between them.
-
-    Construction samples the rig (random sparse control vectors, sealed lips made on purpose)
-    and evaluates the landmarks; `step` trains one epoch; `result` evaluates on held-out samples.
-    """
-
-    def __init__(self, rig: RigModel, landmarks: Landmarks, n_samples: int = 24000, sigma: float = 0.05,
-                 epochs: int = 40, seed: int = 0):
-        self.t0 = time.perf_counter()
-        torch.manual_seed(seed)
-        rng = np.random.default_rng(seed)
-        frame = mouth_frame(rig, landmarks)
-        keep = mouth_controls(rig, landmarks, frame)
-        if landmarks.opener not in keep:
-            keep = np.unique(np.append(keep, landmarks.opener))
-        sub, local = restrict(rig.select(keep), landmarks)
-        local = Landmarks(local.vertices, local.source, int(np.nonzero(keep == landmarks.opener)[0][0]))
-        sub = orient_opener(sub, local, frame)
-        _check_expressive(sub, local, frame)
-        vals = close_some(sub, local, frame, sample_controls(sub, n_samples, rng, local.opener), rng)
-        rest = local.points(sub.basis)
-        feats = features(local.points(sub.evaluate(vals)), rest, frame)
-        n_val = max(200, n_samples // 20)
-        net = CharacterMesh2Rig(feats.shape[1], sub.n_controls)
-        net.mean.copy_(torch.as_tensor(feats[n_val:].mean(0), dtype=torch.float32))
-        net.std.copy_(torch.as_tensor(feats[n_val:].std(0) + 1e-4, dtype=torch.float32))
-        net.lo.copy_(torch.as_tensor(sub.ranges[:, 0], dtype=torch.float32))
-        net.hi.copy_(torch.as_tensor(sub.ranges[:, 1], dtype=torch.float32))
-        self.fit = CharacterFit(sub, local, {n: landmarks.vertices[n] for n in LANDMARKS}, frame, rest, net,
-                                rig_fingerprint(rig))
-        self.held_out = (feats[:n_val], vals[:n_val])
-        self.train = (torch.as_tensor(feats[n_val:], dtype=torch.float32), torch.as_tensor(vals[n_val:], dtype=torch.float32))
-        self.sigma, self.n_samples, self.steps_total, self.steps_done = sigma, len(vals), epochs, 0
-        self.opt = _Adam(net.parameters(), lr=2e-3)
-        self.evaluate = sub.torch_evaluator()
-        self.loss = float("nan")
-
-    @property
-    def done(self) -> bool:
-        return self.steps_done >= self.steps_total
-
-    def step(self) -> float:
-        """One epoch of training; returns its mean loss."""
-        fit, (x_all, y_all) = self.fit, self.train
-        lm_idx = [torch.as_tensor(fit.landmarks.vertices[n]) for n in LANDMARKS]
-        axes = torch.as_tensor(fit.frame.axes, dtype=torch.float32)
-        rest = torch.as_tensor(fit.rest, dtype=torch.float32)
-        w = torch.as_tensor(feature_weights(), dtype=torch.float32).sqrt()
-        span = (fit.net.hi - fit.net.lo).clamp_min(1e-6)
-        self.opt.lr = 2e-3 * 0.5 * (1 + np.cos(np.pi * self.steps_done / self.steps_total))  # cosine decay
-        total, batch = 0.0, 512
-        fit.net.train()
-        with _one_thread():
-            perm = torch.randperm(len(x_all))
-            for lo in range(0, len(perm), batch):
-                idx = perm[lo:lo + batch]
-                pred = fit.net(x_all[idx], self.sigma)
-                f = _torch_features(self.evaluate(pred), lm_idx, rest, axes, float(fit.frame.scale))
-                # mesh-space loss (what the paper evaluates), plus a little rig loss to pick natural mixes
-                loss = (((f - x_all[idx]) * w) ** 2).sum(1).mean() + 0.01 * (((pred - y_all[idx]) / span) ** 2).mean()
-                self.opt.zero_grad()
-                loss.backward()
-                self.opt.step()
-                total += float(loss) * len(idx)
-        fit.net.eval()
-        self.steps_done += 1
-        self.loss = total / len(x_all)
-        return self.loss
-
-    def result(self) -> "CharacterFit":
-        feats, vals = self.held_out
-        self.fit.report = _evaluate(self.fit, feats, vals, self.sigma, self.n_samples, self.t0)
-        return self.fit
-
-
 def orient_opener(sub: RigModel, lm: Landmarks, frame: MouthFrame) -> RigModel:
     """A bone that opens the jaw turns one way only: keep the half of its range that parts the lips."""
     nk = len(sub.key_names)
@@ -805,30 +517,7 @@ def _check_expressive(sub: RigModel, lm: Landmarks, frame: MouthFrame) -> None:
                                 f"bone (or check the lip landmarks)")
 
 
-def _evaluate(fit: CharacterFit, feats, vals, sigma, n, t0) -> FitReport:
-    mm = fit.frame.scale * fit.rig.unit_m * 1000.0
-    truth = fit.points(vals)
-
-    def err(ctrl):
-        p = fit.points(ctrl)
-        lm = np.linalg.norm(p - truth, axis=-1) * fit.rig.unit_m * 1000.0
-        gap = np.abs(lip_gaps(p, fit.frame)[:, 0] - lip_gaps(truth, fit.frame)[:, 0]) * mm
-        return lm, gap
-
-    lm_mlp, _ = err(fit.predict(feats))
-    lm, gap = err(fit.solve(feats))
-    tc = template_carrier()
-    speech = _speechlike_template_values(np.random.default_rng(1), 400)
-    tf = fit.carry(tc.features(speech))
-    got = features(fit.points(fit.solve(tf)), fit.rest, fit.frame)
-    t_err = np.linalg.norm((got[:, :-3] - tf[:, :-3]).reshape(len(tf), -1, 3), axis=-1) * mm
-    t_gap = np.abs(got[:, -3] - tf[:, -3]) * mm
-    return FitReport(n, sigma, time.perf_counter() - t0, [c for c in fit.rig.control_names],
-                     float(lm.mean()), float(lm.max()), float(gap.mean()), float(lm_mlp.mean()),
-                     float(t_err.mean()), float(t_gap.mean()))
-
-
-def _speechlike_template_values(rng: np.random.Generator, n: int) -> np.ndarray:
+def speechlike_template_values(rng: np.random.Generator, n: int) -> np.ndarray:
     """Template rig frames of the kinds speech makes: jaw openings, seals (mouthClose = 2 x jaw), smiles, puckers."""
     from ..head.channels import CLOSE, FACE_CHANNELS, JAW
     from ..head.template_head import seal_to_mouth_close
@@ -842,3 +531,90 @@ def _speechlike_template_values(rng: np.random.Generator, n: int) -> np.ndarray:
     seal = rng.uniform(0, 1, n) < 0.3
     v[:, CLOSE] = seal_to_mouth_close(seal.astype(float), v[:, JAW])
     return np.clip(v, 0.0, 1.0)  # as inference clamps its output
+
+
+# ------------------------------------------------------------------------------ per-frame bounded least squares
+
+def solve_controls(rig: RigModel, lm: Landmarks, frame: MouthFrame, rest: np.ndarray, target: np.ndarray,
+                   init: np.ndarray, prior: float = 5e-5, iters: int = 60, outer: int | None = None) -> np.ndarray:
+    """Controls within their ranges whose landmark features best match `target`, per frame.
+
+    Minimizes |W (f(c) - target)|^2 + prior |(c - init) / span|^2 subject to the ranges: the
+    Mesh2Rig's answer `init` picks the mix, this makes the lip gaps (weighted GAP_WEIGHT) exact.
+    Shape keys are linear, so f is linear in them and one Gauss-Newton step with an exact
+    box-constrained solve (`_box_qp`) suffices; bones turn, so a rig with bones re-linearizes
+    (`outer` times, default 3). Jacobians by finite differences on the numpy rig.
+    """
+    x = np.array(init, np.float64)
+    n, c = x.shape
+    if not n:
+        return x
+    lo, hi = rig.ranges[:, 0], rig.ranges[:, 1]
+    span = np.maximum(hi - lo, 1e-9)
+    w = feature_weights()
+    has_bones = len(rig.bone_names) > 0
+    n_outer = (3 if has_bones else 1) if outer is None else outer
+
+    def feats(v):
+        return features(lm.points(rig.evaluate(v)), rest, frame)
+
+    eps = 1e-3 * span
+    for _ in range(n_outer):
+        f0 = feats(x)
+        if has_bones:  # per-frame Jacobian (N, F, C)
+            probe = np.repeat(x[:, None], c, 1) + np.diag(eps)[None]
+            jac = (feats(probe.reshape(-1, c)).reshape(n, c, -1) - f0[:, None]) / eps[None, :, None]
+            jac = jac.transpose(0, 2, 1)
+        else:  # linear: one Jacobian for every frame
+            base = feats(np.zeros((1, c)))
+            jac = ((feats(np.diag(eps)) - base) / eps[:, None]).T[None]
+        jw = jac * w[None, :, None]
+        hess = np.einsum("nfc,nfd->ncd", jw, jac) + np.diag(prior / span ** 2)[None]
+        g0 = np.einsum("nfc,nf->nc", jw, f0 - target) + prior * (x - init) / span ** 2   # gradient at d = 0
+        d = _box_qp(np.broadcast_to(hess, (n, c, c)), g0, lo - x, hi - x, iters)
+        x = np.clip(x + d, lo, hi)
+    return x
+
+
+def _box_qp(hess: np.ndarray, grad: np.ndarray, lo: np.ndarray, hi: np.ndarray, iters: int = 100) -> np.ndarray:
+    """argmin_d 0.5 d'Hd + g'd subject to lo <= d <= hi, for every frame at once (H: (N, C, C)).
+
+    An active-set (projected Newton) method: solve for the free controls with the others held at
+    their bounds, bind the worst one that leaves the box, free the bound ones whose gradient
+    points inward, repeat on the frames not settled yet. Exact (to rounding) where it settles; the
+    lip-gap weight makes H ill-conditioned, which first-order methods crawl through and this does not.
+    A frame that does not settle keeps its start (d = 0) if that is better.
+    """
+    n, c = grad.shape
+    at_lo = np.zeros((n, c), bool)  # (a warm start from the gradient's signs settled fewer frames: measured)
+    at_hi = np.zeros((n, c), bool)
+    d = np.zeros_like(grad)
+    todo = np.arange(n)
+    eye = np.eye(c)[None]
+    for _ in range(max(1, min(iters, 4 * c))):
+        h, g, l_, u_ = hess[todo], grad[todo], lo[todo], hi[todo]
+        al, ah = at_lo[todo], at_hi[todo]
+        free = ~(al | ah)
+        fixed = np.where(al, l_, np.where(ah, u_, 0.0))
+        a = np.where(free[:, :, None] & free[:, None, :], h, eye)
+        rhs = np.where(free, -g - np.einsum("ncd,nd->nc", h, fixed), fixed)
+        sol = np.linalg.solve(a, rhs[..., None])[..., 0]
+        viol = np.where(free, np.maximum(l_ - sol, 0.0) + np.maximum(sol - u_, 0.0), 0.0)
+        dd = np.clip(sol, l_, u_)
+        g_now = g + np.einsum("ncd,nd->nc", h, dd)
+        release = (al & (g_now < -1e-12)) | (ah & (g_now > 1e-12))
+        d[todo] = dd
+        bind = viol.max(1) > 1e-12
+        worst = viol.argmax(1)
+        r = np.nonzero(bind)[0]
+        al[r, worst[r]] |= sol[r, worst[r]] < l_[r, worst[r]]
+        ah[r, worst[r]] |= sol[r, worst[r]] > u_[r, worst[r]]
+        rel = release & ~bind[:, None]  # a frame binds first, releases once it has nothing to bind
+        al &= ~rel
+        ah &= ~rel
+        at_lo[todo], at_hi[todo] = al, ah
+        todo = todo[bind | rel.any(1)]
+        if not len(todo):
+            break
+    q = 0.5 * np.einsum("nc,ncd,nd->n", d, hess, d) + (grad * d).sum(1)
+    return np.where((q <= 0)[:, None], d, 0.0)  # never worse than where it started (the Mesh2Rig's answer)
