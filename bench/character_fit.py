@@ -197,6 +197,31 @@ def run_head(name, fit, model, style, all_lines, tmpl_cache) -> dict:
     return score(name, gaps_t, gaps_d, gt_t, gt_d, labels, sats)
 
 
+def compare_solvers(fit, all_lines, cache, sigmas_fit=None) -> list[str]:
+    """Mesh2Rig alone vs bounded least squares alone vs both, on the carried speech of every line."""
+    from voice2face.core.runtime.character_fit import solve_controls
+    tc = cf.template_carrier()
+    face = np.concatenate([cache[(x["id"], t)] for x in all_lines for t in (True, False)])
+    target = fit.carry(tc.features(face))
+    mm = fit.frame.scale * fit.rig.unit_m * 1000.0
+    out = []
+    zeros = np.zeros((len(target), fit.rig.n_controls))
+    for name, run in (("Mesh2Rig alone", lambda: fit.predict(target)),
+                      ("bounded LSQ alone (from rest)", lambda: solve_controls(
+                          fit.rig, fit.landmarks, fit.frame, fit.rest, target, zeros, fit.solve_prior * 1e-3, fit.solve_steps)),
+                      ("Mesh2Rig + bounded LSQ (kept)", lambda: fit.solve(target))):
+        t0 = time.perf_counter()
+        ctrl = run()
+        sec = time.perf_counter() - t0
+        got = cf.features(fit.points(ctrl), fit.rest, fit.frame)
+        lm_err = np.linalg.norm((got - target)[:, :-3].reshape(len(got), -1, 3), axis=-1).mean() * mm
+        gap_err = np.abs(got[:, -3] - target[:, -3]) * mm
+        active = (np.abs(ctrl) > 0.02 * np.abs(fit.rig.ranges).max(1)).sum(1).mean()
+        out.append(f"  {name:32s} landmarks {lm_err:.2f} mm, lip gap |err| mean {gap_err.mean():.3f} / max "
+                   f"{gap_err.max():.2f} mm, {active:.1f} controls active per frame, {sec:.2f} s for {len(target)} frames")
+    return out
+
+
 # ------------------------------------------------------------------------------ contact sheet
 
 def contact_sheet(head, fit, model, style, line, out: Path) -> list[str]:
@@ -266,6 +291,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sheet", default=str(ROOT / "data" / "character_fit_sheet.png"))
     ap.add_argument("--quick", action="store_true", help="3 real clips + the sample line")
+    ap.add_argument("--sigma-sweep", action="store_true", help="also refit the avatar at sigma 0, 0.05, 0.3")
     args = ap.parse_args(argv)
     model = cached_bundle(BUNDLED)
     style = choose_style(model, "neutral")
@@ -285,6 +311,19 @@ def main(argv=None) -> None:
     fit, sec = fit_head(head)
     fits.append(("RPM avatar (52 ARKit keys)", fit, sec))
     rows.append(run_head("RPM avatar, fitted", fit, model, style, all_lines, cache))
+    solvers = compare_solvers(fit, all_lines, cache)
+    sweep = []
+    if args.sigma_sweep:
+        from voice2face.core.runtime.character_mesh2rig import fit_character
+        from voice2face.operators import character as character_op
+        rig_model, _ = character_op.gather_rig(bpy.context, head)
+        lm = character_op.landmarks_for(rig_model, head)
+        for sigma in (0.0, 0.05, 0.3):
+            f_s = fit_character(rig_model, lm, sigma=sigma)
+            r = run_head(f"sigma {sigma:g}", f_s, model, style, all_lines, cache)
+            sweep.append(f"  sigma {sigma:<4g} held-out {f_s.report.held_out_mm:.2f} mm (MLP alone "
+                         f"{f_s.report.mlp_only_mm:.2f}), carried speech {f_s.report.transfer_mm:.2f} mm; lines: meet "
+                         f"{r['meet_bilabial']:.3f}, agree {r['agree_default']:.3f}, worst cross {r['worst_cross_mm']:.2f} mm")
     captions = contact_sheet(head, fit, model, style, all_lines[-1], Path(args.sheet))
 
     fresh_scene()
@@ -311,6 +350,11 @@ def main(argv=None) -> None:
               f"{r['saturation']:.3f}")
     print(f"\n  frames {rows[0]['frames']}, /p b m/ frames {rows[0]['bilabial_frames']}, speech frames "
           f"{rows[0]['speech_frames']}")
+    print("\nSolvers on the avatar, all lines' carried motion (both settings):")
+    print("\n".join(solvers))
+    if sweep:
+        print("\nInput noise sigma of the avatar's Mesh2Rig (each a fresh fit):")
+        print("\n".join(sweep))
     print(f"\nContact sheet {args.sheet}:")
     for c in captions:
         print(f"  {c}")

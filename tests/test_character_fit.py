@@ -135,7 +135,9 @@ def _check_shapes(fitted, tol_mm: float, tol_shape: float, best_max: float = 0.1
     vals = np.stack([SHAPES[n] for n in names])
     ctrl = fitted.controls_for_template(vals)
     got = fitted.gap_m(ctrl) * 1000
-    want = carry_gap_mm(np.maximum(tc.gap_m(vals) * 1000, 0.0), k)
+    t_rest = tc.gap_m(SHAPES["rest"][None])[0] * 1000
+    c_rest = fitted.gap_m(np.zeros((1, fitted.rig.n_controls)))[0] * 1000
+    want = carry_gap_mm(np.maximum(tc.gap_m(vals) * 1000, 0.0), t_rest, c_rest, k)
     target = fitted.carry(tc.features(vals))
 
     def shape_err(c):

@@ -80,14 +80,29 @@ class CharacterMesh2Rig(torch.nn.Module):
         return self.lo + u * (self.hi - self.lo)
 
 
-GAP_ABSOLUTE_MM = 2.0  # lip gaps up to this carry in millimetres; wider openings scale with the mouth
+CONTACT_MM = 1.0  # lips closer than this "meet" (the measure of DESIGN.md); the carry keeps that line
 
 
-def carry_gap_mm(gap_mm: np.ndarray, ratio: float) -> np.ndarray:
-    """Template lip gap (mm) -> this head's (mm): itself up to GAP_ABSOLUTE_MM, then scaled by the
-    mouths' width ratio (continuous, increasing), so 'lips meet' is the same frames on both heads."""
+def carry_gap_mm(gap_mm: np.ndarray, t_rest: float, c_rest: float, ratio: float, contact: bool = True) -> np.ndarray:
+    """Template lip gap (mm) -> this head's (mm), increasing and continuous.
+
+    Wide openings scale with the mouths' width `ratio` beyond the rest gaps (template `t_rest` ->
+    this head's `c_rest`). The centre gap (`contact`) keeps CONTACT_MM where it is: lips that meet
+    on the template meet here and no others, so a template rest gap above the line maps just above
+    it on a head whose lips rest closed (they part a little at rest rather than count as sealed). A
+    side pair (not `contact`) maps 0 to its own resting contact and rest to rest.
+    """
     g = np.asarray(gap_mm, np.float64)
-    return np.where(g <= GAP_ABSOLUTE_MM, g, GAP_ABSOLUTE_MM + ratio * (g - GAP_ABSOLUTE_MM))
+    if contact:
+        if t_rest > CONTACT_MM:
+            knots = [(0.0, 0.0), (CONTACT_MM, CONTACT_MM), (t_rest, max(c_rest, 1.1 * CONTACT_MM))]
+        else:
+            knots = [(0.0, 0.0), (t_rest, min(c_rest, CONTACT_MM))]
+    else:
+        knots = [(0.0, min(c_rest, 0.0)), (max(t_rest, 1e-6), c_rest)]
+    xs, ys = np.array(knots).T
+    ys = np.maximum.accumulate(ys)
+    return np.where(g <= xs[-1], np.interp(g, xs, ys), ys[-1] + ratio * (g - xs[-1]))
 
 
 @dataclass
@@ -146,22 +161,24 @@ class CharacterFit:
     def carry(self, template_feats: np.ndarray) -> np.ndarray:
         """Template features -> this head's target features.
 
-        Offsets carry as they are (mouth widths). Lip gaps carry as contact does: a gap up to
-        GAP_ABSOLUTE_MM keeps its size in millimetres (lips that meet, or nearly, do so on any
-        head), a wider opening scales with the mouth. Lips never cross (gap >= 0). The two heads'
-        lips rest at different gaps, so the vertical offsets of each gap pair are then moved,
-        half each, to agree with the pair's gap: the gap decides.
+        Offsets carry as they are (mouth widths). Lip gaps carry by `carry_gap_mm`: the centre
+        keeps the contact line (lips meet here exactly where they meet on the template), wider
+        openings scale with the mouth, and the template's lips never cross this head's. The two
+        heads' lips rest at different gaps, so the vertical offsets of each gap pair are then
+        moved, half each, to agree with the pair's gap: the gap decides.
         """
         f = np.array(template_feats, np.float64)
         tc = template_carrier()
         t_mm = tc.frame.scale * tc.rig.unit_m * 1000.0
         c_mm = self.frame.scale * self.rig.unit_m * 1000.0
         rest_gap = lip_gaps(self.rest[None], self.frame)[0]
+        t_rest = lip_gaps(tc.rest[None], tc.frame)[0]
         idx = {n: i for i, n in enumerate(LANDMARKS)}
         up = 1  # offsets are in the frame's axes: (left, up, forward) per landmark
         for k, (u, lo) in enumerate(GAP_PAIRS):
             g = 3 * len(LANDMARKS) + k
-            f[:, g] = carry_gap_mm(np.maximum(f[:, g], 0.0) * t_mm, c_mm / t_mm) / c_mm
+            f[:, g] = carry_gap_mm(np.maximum(f[:, g], 0.0) * t_mm, t_rest[k] * t_mm, rest_gap[k] * c_mm,
+                                   c_mm / t_mm, contact=(k == 0)) / c_mm
             cu, cl = 3 * idx[u] + up, 3 * idx[lo] + up
             fix = f[:, g] - (rest_gap[k] + f[:, cu] - f[:, cl])
             f[:, cu] += 0.5 * fix
