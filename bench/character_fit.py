@@ -147,14 +147,14 @@ def template_curves(model, style, line, transcript: bool) -> np.ndarray:
 
 # ------------------------------------------------------------------------------ scoring
 
-def saturation(values: np.ndarray, ranges: np.ndarray) -> float:
+def saturation(values: np.ndarray, ranges: np.ndarray) -> np.ndarray:
+    """Per control, the share of frames within 1% of the far end of its range."""
     lo, hi = ranges[:, 0], ranges[:, 1]
     far = np.where(np.abs(hi) >= np.abs(lo), hi, lo)
-    at = np.abs(values - far) <= 0.01 * np.abs(far - np.clip(0, lo, hi)).clip(1e-9)
-    return float(at.mean(0).max()) if len(values) else 0.0
+    return (np.abs(values - far) <= 0.01 * np.abs(far - np.clip(0, lo, hi)).clip(1e-9)).mean(0)
 
 
-def score(name, gaps_t, gaps_d, gaps_t_tmpl, gaps_d_tmpl, labels, sats) -> dict:
+def score(name, gaps_t, gaps_d, gaps_t_tmpl, gaps_d_tmpl, labels, sats, control_names) -> dict:
     lab = np.concatenate(labels)
     gt, gd = np.concatenate(gaps_t), np.concatenate(gaps_d)
     bil = np.isin(lab, list(BILABIALS))
@@ -170,7 +170,10 @@ def score(name, gaps_t, gaps_d, gaps_t_tmpl, gaps_d_tmpl, labels, sats) -> dict:
         worst_cross_mm=float(max(0.0, -gt.min(), -gd.min())),
         open_vowel_median_mm=float(np.median(gd[vow])),
         open_vowel_median_transcript_mm=float(np.median(gt[vow])),
-        saturation=float(max(sats)),
+        saturation=float(np.max(sat_all := np.average(np.stack([s_ for s_, _ in sats]), axis=0,
+                                                      weights=[n_ for _, n_ in sats]))),
+        saturated=control_names[int(np.argmax(sat_all))],
+        saturation_worst_line=float(max(s_.max() for s_, _ in sats)),
         frames=int(len(lab)), bilabial_frames=int(bil.sum()), speech_frames=int(speech.sum()))
 
 
@@ -188,13 +191,15 @@ def run_head(name, fit, model, style, all_lines, tmpl_cache) -> dict:
             if fit is None:  # the template head keyed by name: its own channel values
                 dst.append(tmpl_gap)
                 ranges = np.tile([0.0, 1.0], (face.shape[1], 1))
-                sats.append(saturation(face, ranges))
+                sats.append((saturation(face, ranges), len(face)))
+                names = list(FACE_CHANNELS)
             else:
                 ctrl = fit.controls_for_template(face)
                 dst.append(fit.gap_m(ctrl) * 1000.0)
-                sats.append(saturation(ctrl, fit.rig.ranges))
+                sats.append((saturation(ctrl, fit.rig.ranges), len(ctrl)))
+                names = [n.split(":", 1)[1] for n in fit.rig.control_names]
         labels.append(frame_labels(line["phones"], len(gaps_t[-1])))
-    return score(name, gaps_t, gaps_d, gt_t, gt_d, labels, sats)
+    return score(name, gaps_t, gaps_d, gt_t, gt_d, labels, sats, names)
 
 
 def compare_solvers(fit, all_lines, cache, sigmas_fit=None) -> list[str]:
@@ -291,6 +296,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sheet", default=str(ROOT / "data" / "character_fit_sheet.png"))
     ap.add_argument("--quick", action="store_true", help="3 real clips + the sample line")
+    ap.add_argument("--heads", default="template,avatar,visemes", help="which heads to fit and score")
     ap.add_argument("--sigma-sweep", action="store_true", help="also refit the avatar at sigma 0, 0.05, 0.3")
     args = ap.parse_args(argv)
     model = cached_bundle(BUNDLED)
@@ -298,40 +304,42 @@ def main(argv=None) -> None:
     all_lines = lines(args.quick)
     cache, rows, fits = {}, [], []
 
+    heads = set(args.heads.split(","))
+    solvers, sweep, captions = [], [], []
     fresh_scene()
     rows.append(run_head("template head, keyed by name (today)", None, model, style, all_lines, cache))
-
-    bpy.ops.voice2face.add_template_head()
-    fit, sec = fit_head(bpy.context.scene.objects["V2F_Head"])
-    fits.append(("template head, fitted", fit, sec))
-    rows.append(run_head("template head, fitted", fit, model, style, all_lines, cache))
-
-    fresh_scene()
-    head = import_avatar()
-    fit, sec = fit_head(head)
-    fits.append(("RPM avatar (52 ARKit keys)", fit, sec))
-    rows.append(run_head("RPM avatar, fitted", fit, model, style, all_lines, cache))
-    solvers = compare_solvers(fit, all_lines, cache)
-    sweep = []
-    if args.sigma_sweep:
-        from voice2face.core.runtime.character_mesh2rig import fit_character
-        from voice2face.operators import character as character_op
-        rig_model, _ = character_op.gather_rig(bpy.context, head)
-        lm = character_op.landmarks_for(rig_model, head)
-        for sigma in (0.0, 0.05, 0.3):
-            f_s = fit_character(rig_model, lm, sigma=sigma)
-            r = run_head(f"sigma {sigma:g}", f_s, model, style, all_lines, cache)
-            sweep.append(f"  sigma {sigma:<4g} held-out {f_s.report.held_out_mm:.2f} mm (MLP alone "
-                         f"{f_s.report.mlp_only_mm:.2f}), carried speech {f_s.report.transfer_mm:.2f} mm; lines: meet "
-                         f"{r['meet_bilabial']:.3f}, agree {r['agree_default']:.3f}, worst cross {r['worst_cross_mm']:.2f} mm")
-    captions = contact_sheet(head, fit, model, style, all_lines[-1], Path(args.sheet))
-
-    fresh_scene()
-    head = import_avatar()
-    make_viseme_only(head)
-    vfit, sec = fit_head(head)
-    fits.append(("RPM avatar, viseme-only (15 keys)", vfit, sec))
-    rows.append(run_head("RPM avatar viseme-only, fitted", vfit, model, style, all_lines, cache))
+    if "template" in heads:
+        bpy.ops.voice2face.add_template_head()
+        fit, sec = fit_head(bpy.context.scene.objects["V2F_Head"])
+        fits.append(("template head, fitted", fit, sec))
+        rows.append(run_head("template head, fitted", fit, model, style, all_lines, cache))
+    if "avatar" in heads:
+        fresh_scene()
+        head = import_avatar()
+        fit, sec = fit_head(head)
+        fits.append(("RPM avatar (52 ARKit keys)", fit, sec))
+        rows.append(run_head("RPM avatar, fitted", fit, model, style, all_lines, cache))
+        solvers = compare_solvers(fit, all_lines, cache)
+        if args.sigma_sweep:
+            from voice2face.core.runtime.character_mesh2rig import fit_character
+            from voice2face.operators import character as character_op
+            rig_model, _ = character_op.gather_rig(bpy.context, head)
+            lm = character_op.landmarks_for(rig_model, head)
+            for sigma in (0.0, 0.05, 0.3):
+                f_s = fit_character(rig_model, lm, sigma=sigma)
+                r = run_head(f"sigma {sigma:g}", f_s, model, style, all_lines, cache)
+                sweep.append(f"  sigma {sigma:<4g} held-out {f_s.report.held_out_mm:.2f} mm (MLP alone "
+                             f"{f_s.report.mlp_only_mm:.2f}), carried speech {f_s.report.transfer_mm:.2f} mm; lines: "
+                             f"meet {r['meet_bilabial']:.3f}, agree {r['agree_default']:.3f}, worst cross "
+                             f"{r['worst_cross_mm']:.2f} mm")
+        captions = contact_sheet(head, fit, model, style, all_lines[-1], Path(args.sheet))
+    if "visemes" in heads:
+        fresh_scene()
+        head = import_avatar()
+        make_viseme_only(head)
+        vfit, sec = fit_head(head)
+        fits.append(("RPM avatar, viseme-only (15 keys)", vfit, sec))
+        rows.append(run_head("RPM avatar viseme-only, fitted", vfit, model, style, all_lines, cache))
 
     print(f"\nLines: {len(all_lines)} ({', '.join(x['id'] for x in all_lines)}); 30 fps frames scored")
     print("\nFits (on this machine):")
@@ -347,7 +355,7 @@ def main(argv=None) -> None:
         print(f"  {r['head']:38s} {r['meet_bilabial']:6.3f} [{r['meet_bilabial_template']:.3f}]"
               f"{'':18s}{r['agree_default']:6.3f}{'':16s}{r['worst_cross_mm']:5.2f} mm   "
               f"{r['open_vowel_median_mm']:5.1f} / {r['open_vowel_median_transcript_mm']:5.1f} mm{'':22s}"
-              f"{r['saturation']:.3f}")
+              f"{r['saturation']:.3f} ({r['saturated']}; worst line {r['saturation_worst_line']:.3f})")
     print(f"\n  frames {rows[0]['frames']}, /p b m/ frames {rows[0]['bilabial_frames']}, speech frames "
           f"{rows[0]['speech_frames']}")
     print("\nSolvers on the avatar, all lines' carried motion (both settings):")
