@@ -268,22 +268,28 @@ def test_fit_files_round_trip_and_bad_files_name_the_field(scene, tmp_path):
     assert "voice2face_fit" not in other
 
 
-def test_generate_keys_a_fitted_viseme_head_and_an_unfitted_one_is_refused_as_before(scene):
+def test_generate_keys_a_fitted_head_through_its_fit_and_an_unfitted_one_as_before(scene):
     from voice2face.operators import keying
     head = viseme_head()
     se = scene.sequence_editor_create()
     se.active_strip = se.strips.new_sound("line", str(ROOT / "samples" / "sample_line.wav"), 1, 1)
-    with pytest.raises(RuntimeError, match="none of the model's channels"):
-        bpy.ops.voice2face.generate_lipsync()
-    assert head.data.shape_keys.animation_data is None
+    frames = np.arange(1, 60)
+    assert bpy.ops.voice2face.generate_lipsync() == {"FINISHED"}  # unfitted: the by-name (viseme map) path
+    before = keying.read_curves(head.data.shape_keys, frames)
     fitted = fit(head)
     bpy.context.view_layer.objects.active = head
     assert bpy.ops.voice2face.generate_lipsync() == {"FINISHED"}
-    curves = keying.read_curves(head.data.shape_keys, np.arange(1, 60))
+    curves = keying.read_curves(head.data.shape_keys, frames)
     keyed = {p.split('"')[1] for p, _ in curves}
     assert keyed == set(fitted.rig.key_names) and all(n.startswith("viseme_") for n in keyed)
     pp = np.array(curves[('key_blocks["viseme_PP"].value', 0)])
     assert pp.max() > 0.3  # the sample line's /b/ and /m/ at its start press the lips
+    assert any(not np.allclose(curves[k], before[k], atol=1e-3) for k in curves if k in before)
+    # Clear Fit: back to exactly the unfitted keys
+    assert bpy.ops.voice2face.clear_fit() == {"FINISHED"}
+    assert bpy.ops.voice2face.generate_lipsync() == {"FINISHED"}
+    again = keying.read_curves(head.data.shape_keys, frames)
+    assert again.keys() == before.keys() and all(np.allclose(again[k], before[k]) for k in before)
 
 
 def test_fit_in_the_ui_shows_progress_and_esc_leaves_the_head_unchanged(scene):
