@@ -332,3 +332,30 @@ def test_fit_in_the_ui_shows_progress_and_esc_leaves_the_head_unchanged(scene):
     assert any("Esc to cancel" in (s or "") for s in status)
     assert "voice2face_fit" not in head and not any(n in head.vertex_groups for n in cf.LANDMARKS)
     assert "cancelled" in op.reports[-1][1]
+
+
+def test_the_batch_keys_a_fitted_head_of_a_blend_through_its_fit(scene, tmp_path):
+    """The batch's .blend side (operators/batch.build_blend) on a scene whose head is fitted."""
+    from voice2face.core.runtime.batch import Line, curve_document, write_curves
+    from voice2face.core.runtime.lines import LINE_CHANNELS
+    from voice2face.operators import batch, character, keying
+    head = viseme_head()
+    fitted = fit(head)
+    scene_path = tmp_path / "scene.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(scene_path))
+    frames = np.stack([SHAPES[n] for n in ("rest", "sealed", "open", "sealed", "rest")])  # 5 frames at 30 fps
+    values = np.concatenate([frames, np.zeros((len(frames), len(LINE_CHANNELS) - frames.shape[1]))], 1)
+    curves = tmp_path / "line1.json"
+    write_curves(curves, curve_document("line1", 30, LINE_CHANNELS, values, "line1.wav", len(frames) / 30, "m", "p"))
+    keyed, problems, _ = batch.build_blend([(Line("line1", tmp_path / "line1.wav"), curves)], tmp_path / "out.blend",
+                                           scene_path, "Visemes", log=lambda s: None)
+    assert keyed == 1 and not problems
+    bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "out.blend"))
+    head = bpy.data.objects["Visemes"]
+    got = keying.read_curves(head.data.shape_keys, np.arange(1, 6))
+    assert {p.split('"')[1] for p, _ in got} == set(fitted.rig.key_names)
+    fps = bpy.context.scene.render.fps / bpy.context.scene.render.fps_base
+    want = character.stored_fit(head).controls_for_template(
+        np.stack([np.interp(np.arange(5) / fps, np.arange(5) / 30, frames[:, c]) for c in range(frames.shape[1])], 1))
+    for i, name in enumerate(fitted.rig.key_names):
+        assert np.allclose(got[(f'key_blocks["{name}"].value', 0)], want[:, i], atol=1e-4), name
