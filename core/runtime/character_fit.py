@@ -21,7 +21,6 @@ linear-blend skinning of face bones, each turning about one axis through its hea
 from __future__ import annotations
 
 import hashlib
-import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -133,17 +132,14 @@ def _rotations(axis: np.ndarray, angles: np.ndarray) -> np.ndarray:
 def rig_fingerprint(rig: RigModel) -> str:
     """Hash of what the fit depends on (controls, ranges, geometry and motion): a changed rig differs."""
     sha = hashlib.sha256()
+    size = max(float(np.ptp(rig.basis, axis=0).max()) if len(rig.basis) else 1.0, 1e-12)  # cm or m hash alike
     sha.update("\n".join(rig.control_names).encode())
-    for a in (rig.ranges, rig.basis, rig.deltas, rig.bone_pivot, rig.bone_axis, rig.bone_weights):
-        sha.update(np.round(np.asarray(a, np.float64) / max(rig.scale_hint(), 1e-12) * 1e5).astype(np.int64).tobytes())
+    for a, unit in ((rig.ranges, 1.0), (rig.basis, size), (rig.deltas, size), (rig.bone_pivot, size),
+                    (rig.bone_axis, 1.0), (rig.bone_weights, 1.0)):
+        sha.update(np.round(np.asarray(a, np.float64) / unit * 1e5).astype(np.int64).tobytes())
     return sha.hexdigest()[:16]
 
 
-def _scale_hint(self: RigModel) -> float:
-    return float(np.ptp(self.basis, axis=0).max()) if len(self.basis) else 1.0
-
-
-RigModel.scale_hint = _scale_hint  # relative rounding: the same rig in cm or m hashes alike
 
 
 # ------------------------------------------------------------------------------ landmarks
