@@ -359,3 +359,16 @@ def test_the_batch_keys_a_fitted_head_of_a_blend_through_its_fit(scene, tmp_path
         np.stack([np.interp(np.arange(5) / fps, np.arange(5) / 30, frames[:, c]) for c in range(frames.shape[1])], 1))
     for i, name in enumerate(fitted.rig.key_names):
         assert np.allclose(got[(f'key_blocks["{name}"].value', 0)], want[:, i], atol=1e-4), name
+
+
+def test_a_landmark_set_by_hand_is_used_and_a_bad_one_is_refused(scene):
+    from voice2face.operators import character
+    head = arkit_like_head()
+    with pytest.raises(RuntimeError, match="indices must be below"):
+        bpy.ops.voice2face.set_landmark(landmark="lip_upper_center", vertices=f"1,{len(head.data.vertices)}")
+    assert "lip_upper_center" not in head.vertex_groups
+    assert bpy.ops.voice2face.set_landmark(landmark="lip_upper_center", vertices="2784, 2785, 2786") == {"FINISHED"}
+    rg, _ = character.gather_rig(bpy.context, head)
+    lm = character.landmarks_for(rg, head)
+    assert lm.vertices["lip_upper_center"].tolist() == [2784, 2785, 2786] and lm.source["lip_upper_center"] == "user"
+    assert lm.source["lip_lower_center"] == "detected"
