@@ -7,10 +7,9 @@ Everything that can fail runs before the scene is touched.
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import bpy
 import numpy as np
@@ -18,7 +17,7 @@ from bpy.props import EnumProperty, IntProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from ..core.runtime import character_fit as cf
-from . import targets
+from . import modal, targets
 from .keying import ChannelTarget
 
 if TYPE_CHECKING:
@@ -384,10 +383,7 @@ class VOICE2FACE_OT_fit_character(bpy.types.Operator):
         except _errors() as err:
             self.report({"ERROR"}, str(err))
             return {"CANCELLED"}
-        wm = context.window_manager
-        self._timer = wm.event_timer_add(0.02, window=context.window)
-        wm.modal_handler_add(self)
-        wm.progress_begin(0, self._fitter.steps_total)
+        modal.start(self, context, self._fitter.steps_total, 0.02)
         return {"RUNNING_MODAL"}
 
     def modal(self, context, event):
@@ -398,8 +394,7 @@ class VOICE2FACE_OT_fit_character(bpy.types.Operator):
             return {"PASS_THROUGH"}
         f = self._fitter
         f.step()
-        context.window_manager.progress_update(f.steps_done)
-        context.workspace.status_text_set(f"Fit Character: epoch {f.steps_done}/{f.steps_total}, "
+        modal.show(context, f.steps_done, f"Fit Character: epoch {f.steps_done}/{f.steps_total}, "
                                           f"loss {f.loss:.5f} (Esc to cancel)")
         if f.done:
             self._end_modal(context)
@@ -407,12 +402,7 @@ class VOICE2FACE_OT_fit_character(bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def _end_modal(self, context):
-        wm = context.window_manager
-        if self._timer is not None:
-            wm.event_timer_remove(self._timer)
-            self._timer = None
-        wm.progress_end()
-        context.workspace.status_text_set(None)
+        modal.end(self, context)
 
     def cancel(self, context):
         self._end_modal(context)

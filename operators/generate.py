@@ -16,6 +16,8 @@ import time
 import bpy
 from bpy.props import StringProperty
 
+from . import modal
+
 MODAL_MIN_SECONDS = 3.0  # shorter lines finish before a progress bar would be seen
 
 _ERRORS: tuple = ()
@@ -143,10 +145,7 @@ class VOICE2FACE_OT_generate_lipsync(bpy.types.Operator):
         if len(job.samples) / 16000 < MODAL_MIN_SECONDS:
             return self._run_sync(job, self._t0)
         self._worker = LineWorker(job, StageClock(len(job.frames)))
-        wm = context.window_manager
-        self._timer = wm.event_timer_add(0.1, window=context.window)
-        wm.modal_handler_add(self)
-        wm.progress_begin(0, 100)
+        modal.start(self, context, 100, 0.1)
         self._show(context, 0.0, "reading")
         return {"RUNNING_MODAL"}
 
@@ -186,20 +185,11 @@ class VOICE2FACE_OT_generate_lipsync(bpy.types.Operator):
     def _show(self, context, fraction: float, stage: str) -> None:
         gen = context.scene.voice2face.generation
         gen.progress, gen.status = fraction, f"'{self._worker.job.strip_name}': {stage}"
-        context.window_manager.progress_update(int(100 * fraction))
-        context.workspace.status_text_set(
-            f"Generate Lip Sync: '{self._worker.job.strip_name}' {stage}, {100 * fraction:.0f}% (Esc to cancel)")
-        for area in context.screen.areas:
-            if area.type == "VIEW_3D":
-                area.tag_redraw()
+        modal.show(context, int(100 * fraction),
+                   f"Generate Lip Sync: '{self._worker.job.strip_name}' {stage}, {100 * fraction:.0f}% (Esc to cancel)")
 
     def _end_modal(self, context) -> None:
-        wm = context.window_manager
-        if self._timer is not None:
-            wm.event_timer_remove(self._timer)
-            self._timer = None
-        wm.progress_end()
-        context.workspace.status_text_set(None)
+        modal.end(self, context)
         gen = context.scene.voice2face.generation
         gen.progress, gen.status = -1.0, ""
 

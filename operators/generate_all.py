@@ -24,6 +24,7 @@ import time
 import bpy
 import numpy as np
 
+from . import modal
 from .generate import LineWorker, StageClock, errors, log
 
 SOURCE_PROP = "voice2face_source"  # on a line's Action: what it was generated from (for Skip Done)
@@ -257,10 +258,7 @@ class VOICE2FACE_OT_generate_all(bpy.types.Operator):
         if not self._start(context):
             return {"CANCELLED"}
         self._next()
-        wm = context.window_manager
-        self._timer = wm.event_timer_add(0.1, window=context.window)
-        wm.modal_handler_add(self)
-        wm.progress_begin(0, 100)
+        modal.start(self, context, 100, 0.1)
         return {"RUNNING_MODAL"}
 
     def _next(self) -> None:
@@ -297,21 +295,12 @@ class VOICE2FACE_OT_generate_all(bpy.types.Operator):
         fraction = (len(run.done) + w.clock.fraction) / run.total
         gen = context.scene.voice2face.generation
         gen.progress, gen.status = fraction, f"line {len(run.done) + 1}/{run.total} '{w.job.strip_name}'"
-        context.window_manager.progress_update(int(100 * fraction))
-        context.workspace.status_text_set(f"Generate All: {gen.status} {w.clock.stage}, {100 * fraction:.0f}% "
-                                          "(Esc to stop; finished lines are kept)")
-        for area in context.screen.areas:
-            if area.type == "VIEW_3D":
-                area.tag_redraw()
+        modal.show(context, int(100 * fraction), f"Generate All: {gen.status} {w.clock.stage}, "
+                   f"{100 * fraction:.0f}% (Esc to stop; finished lines are kept)")
         return {"RUNNING_MODAL"}
 
     def _end_modal(self, context) -> None:
-        wm = context.window_manager
-        if self._timer is not None:
-            wm.event_timer_remove(self._timer)
-            self._timer = None
-        wm.progress_end()
-        context.workspace.status_text_set(None)
+        modal.end(self, context)
         gen = context.scene.voice2face.generation
         gen.progress, gen.status = -1.0, ""
 

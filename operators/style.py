@@ -13,6 +13,8 @@ import bpy
 from bpy.props import IntProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
+from . import modal
+
 _ERRORS: tuple = ()
 
 
@@ -192,10 +194,7 @@ class VOICE2FACE_OT_optimize_style(bpy.types.Operator):
         except _errors() as err:
             self.report({"ERROR"}, str(err))
             return {"CANCELLED"}
-        wm = context.window_manager
-        self._timer = wm.event_timer_add(0.02, window=context.window)
-        wm.modal_handler_add(self)
-        wm.progress_begin(0, self._n_steps)
+        modal.start(self, context, self._n_steps, 0.02)
         context.scene.voice2face.optimize_progress = 0.0
         return {"RUNNING_MODAL"}
 
@@ -210,24 +209,15 @@ class VOICE2FACE_OT_optimize_style(bpy.types.Operator):
             opt.step()
         settings = context.scene.voice2face
         settings.optimize_progress = opt.steps_done / self._n_steps
-        context.window_manager.progress_update(opt.steps_done)
-        context.workspace.status_text_set(
-            f"Optimize Style: step {opt.steps_done}/{self._n_steps}, mse {opt.loss:.4f} (Esc to cancel)")
-        for area in context.screen.areas:
-            if area.type == "VIEW_3D":
-                area.tag_redraw()
+        modal.show(context, opt.steps_done,
+                   f"Optimize Style: step {opt.steps_done}/{self._n_steps}, mse {opt.loss:.4f} (Esc to cancel)")
         if opt.steps_done >= self._n_steps:
             self._end_modal(context)
             return self._finish(context, cancelled=False)
         return {"RUNNING_MODAL"}
 
     def _end_modal(self, context):
-        wm = context.window_manager
-        if self._timer is not None:
-            wm.event_timer_remove(self._timer)
-            self._timer = None
-        wm.progress_end()
-        context.workspace.status_text_set(None)
+        modal.end(self, context)
         context.scene.voice2face.optimize_progress = -1.0
 
     def cancel(self, context):

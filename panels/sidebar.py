@@ -4,12 +4,23 @@ from __future__ import annotations
 import bpy
 
 
-class VOICE2FACE_PT_main(bpy.types.Panel):
-    bl_idname = "VOICE2FACE_PT_main"
-    bl_label = "Voice2Face"
+class _Sidebar:
+    """Where every Voice2Face panel lives: 3D View › Sidebar › Voice2Face."""
+
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
     bl_category = "Voice2Face"
+
+
+class _SubPanel(_Sidebar):
+    """A sub-panel of the main Voice2Face panel."""
+
+    bl_parent_id = "VOICE2FACE_PT_main"
+
+
+class VOICE2FACE_PT_main(_Sidebar, bpy.types.Panel):
+    bl_idname = "VOICE2FACE_PT_main"
+    bl_label = "Voice2Face"
 
     def draw(self, context):
         layout = self.layout
@@ -50,13 +61,9 @@ class VOICE2FACE_UL_style_presets(bpy.types.UIList):
         op.name = item.name
 
 
-class VOICE2FACE_PT_style(bpy.types.Panel):
+class VOICE2FACE_PT_style(_SubPanel, bpy.types.Panel):
     bl_idname = "VOICE2FACE_PT_style"
     bl_label = "Style"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "Voice2Face"
-    bl_parent_id = "VOICE2FACE_PT_main"
 
     def draw(self, context):
         from ..weights_io.presets import available_presets
@@ -98,13 +105,9 @@ class VOICE2FACE_UL_name_map(bpy.types.UIList):
         row.prop(item, "gain", text="")
 
 
-class VOICE2FACE_PT_name_map(bpy.types.Panel):
+class VOICE2FACE_PT_name_map(_SubPanel, bpy.types.Panel):
     bl_idname = "VOICE2FACE_PT_name_map"
     bl_label = "Name Map"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "Voice2Face"
-    bl_parent_id = "VOICE2FACE_PT_main"
     bl_options = {"DEFAULT_CLOSED"}
 
     def draw(self, context):
@@ -140,13 +143,9 @@ class VOICE2FACE_UL_references(bpy.types.UIList):
         row.label(text=f"{item.frame_start}-{item.frame_end}")
 
 
-class VOICE2FACE_PT_references(bpy.types.Panel):
+class VOICE2FACE_PT_references(_SubPanel, bpy.types.Panel):
     bl_idname = "VOICE2FACE_PT_references"
     bl_label = "Style References"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "Voice2Face"
-    bl_parent_id = "VOICE2FACE_PT_main"
     bl_options = {"DEFAULT_CLOSED"}
 
     def draw(self, context):
@@ -185,15 +184,11 @@ class VOICE2FACE_PT_references(bpy.types.Panel):
 
 
 # ---------------------------------------------------------------------------------- Generate All (ext)
-class VOICE2FACE_PT_generate_all(bpy.types.Panel):
+class VOICE2FACE_PT_generate_all(_SubPanel, bpy.types.Panel):
     """A running generation's progress; Generate All's strip choice and placement."""
 
     bl_idname = "VOICE2FACE_PT_generate_all"
     bl_label = "Generate All"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "Voice2Face"
-    bl_parent_id = "VOICE2FACE_PT_main"
 
     def draw(self, context):
         layout = self.layout
@@ -208,14 +203,10 @@ class VOICE2FACE_PT_generate_all(bpy.types.Panel):
         layout.operator("voice2face.generate_all", icon="SEQ_STRIP_DUPLICATE")
 
 
-class VOICE2FACE_PT_character(bpy.types.Panel):
+class VOICE2FACE_PT_character(_SubPanel, bpy.types.Panel):
     """Fit to Character: landmarks and the head's own Mesh2Rig (operators/character.py)."""
 
     bl_label = "Character"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "Voice2Face"
-    bl_parent_id = "VOICE2FACE_PT_main"
     bl_options = {"DEFAULT_CLOSED"}
 
     def draw(self, context):

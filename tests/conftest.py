@@ -17,6 +17,25 @@ _checkout.import_checkout()
 import pytest  # noqa: E402
 
 
+@pytest.fixture(scope="module")
+def addon():
+    """The add-on registered for one test module (`pytestmark = pytest.mark.usefixtures("addon")`)."""
+    import voice2face
+    voice2face.register()
+    yield voice2face
+    voice2face.unregister()
+
+
+@pytest.fixture
+def scene():
+    """An empty scene at 24 fps, Blender's factory settings otherwise."""
+    import bpy
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    sc = bpy.context.scene
+    sc.render.fps, sc.render.fps_base = 24, 1.0
+    return sc
+
+
 @pytest.fixture
 def tiny_model():
     """A small, untrained model with the template head's real dimensions (for I/O tests, not quality)."""

@@ -1,7 +1,6 @@
 """The add-on in Blender (bpy, background mode): registration, template head, Generate Lip Sync."""
 import json
 import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -19,19 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "samples" / "sample_line.wav"
 
 
-@pytest.fixture(scope="module", autouse=True)
-def addon():
-    voice2face.register()
-    yield voice2face
-    voice2face.unregister()
-
-
-@pytest.fixture
-def scene():
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    sc = bpy.context.scene
-    sc.render.fps, sc.render.fps_base = 24, 1.0
-    return sc
+pytestmark = pytest.mark.usefixtures("addon")
 
 
 def add_head():

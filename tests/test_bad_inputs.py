@@ -25,7 +25,6 @@ import soundfile as sf
 
 bpy = pytest.importorskip("bpy")
 
-import voice2face  # noqa: E402
 from conftest import make_tiny_model  # noqa: E402
 from voice2face.core.head import channels  # noqa: E402
 from voice2face.core.runtime import audio as audio_mod  # noqa: E402
@@ -40,11 +39,7 @@ SR = 16000
 # ---------------------------------------------------------------------------------------------
 # Shared material: a tiny bundle, speech, the audio cases
 
-@pytest.fixture(scope="module", autouse=True)
-def addon():
-    voice2face.register()
-    yield voice2face
-    voice2face.unregister()
+pytestmark = pytest.mark.usefixtures("addon")
 
 
 @pytest.fixture(scope="module")

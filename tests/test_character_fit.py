@@ -11,7 +11,6 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-import voice2face  # noqa: E402
 from voice2face.core.head import channels, rig  # noqa: E402
 from voice2face.core.head.template_head import template_head  # noqa: E402
 from voice2face.core.runtime import character_fit as cf  # noqa: E402
@@ -20,17 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 FAST = dict(samples=8000, epochs=15)  # a quick fit: enough for these shapes (the bench fits with the defaults)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def addon():
-    voice2face.register()
-    yield voice2face
-    voice2face.unregister()
-
-
-@pytest.fixture
-def scene():
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    return bpy.context.scene
+pytestmark = pytest.mark.usefixtures("addon")
 
 
 def _v(**kw) -> np.ndarray:

@@ -9,7 +9,6 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-import voice2face  # noqa: E402
 from voice2face.core.head import channels  # noqa: E402
 from voice2face.core.runtime import name_map  # noqa: E402
 
@@ -21,19 +20,7 @@ AVATAR = next((p / "shared" / AVATAR_NAME for p in ROOT.parents if (p / "shared"
 needs_avatar = pytest.mark.skipif(AVATAR is None, reason=f"shared/{AVATAR_NAME} not found beside the checkout")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def addon():
-    voice2face.register()
-    yield voice2face
-    voice2face.unregister()
-
-
-@pytest.fixture
-def scene():
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    sc = bpy.context.scene
-    sc.render.fps, sc.render.fps_base = FPS, 1.0
-    return sc
+pytestmark = pytest.mark.usefixtures("addon")
 
 
 @pytest.fixture(scope="module")

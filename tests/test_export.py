@@ -88,23 +88,10 @@ def test_batch_writes_one_csv_per_line_beside_its_curve_file(tmp_path):
 
 # ------------------------------------------------------------------------------------------ in Blender
 bpy = pytest.importorskip("bpy")
-import voice2face  # noqa: E402
 from voice2face.core.head import channels  # noqa: E402
 
 
-@pytest.fixture(scope="module", autouse=True)
-def addon():
-    voice2face.register()
-    yield
-    voice2face.unregister()
-
-
-@pytest.fixture
-def scene():
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    sc = bpy.context.scene
-    sc.render.fps, sc.render.fps_base = 24, 1.0
-    return sc
+pytestmark = pytest.mark.usefixtures("addon")
 
 
 def generate_on(head, scene, strip_name="line", start=1):

@@ -1,5 +1,4 @@
 """Generate Lip Sync's UI path (modal: worker thread, timer, progress, Esc) and Generate All."""
-import time
 from pathlib import Path
 from types import SimpleNamespace
 from unittest import mock
@@ -9,26 +8,13 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-import voice2face  # noqa: E402
 from voice2face.core.head import channels  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "samples" / "sample_line.wav"  # 3.7 s: above MODAL_MIN_SECONDS
 
 
-@pytest.fixture(scope="module", autouse=True)
-def addon():
-    voice2face.register()
-    yield
-    voice2face.unregister()
-
-
-@pytest.fixture
-def scene():
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    sc = bpy.context.scene
-    sc.render.fps, sc.render.fps_base = 24, 1.0
-    return sc
+pytestmark = pytest.mark.usefixtures("addon")
 
 
 def add_head():

@@ -54,7 +54,7 @@ from .files import (
     try_lock,
     write_atomic,
 )
-from .progress import format_seconds
+from .progress import bar, format_seconds
 
 FORMAT = "voice2face-curves"
 VERSION = 1
@@ -511,9 +511,7 @@ class BatchProgress:
         worked = self.done + self.failed
         rate = worked / elapsed
         left = (self.total - finished) / rate if rate > 0 else float("inf")
-        width = 24
-        filled = int(width * finished / max(self.total, 1))
-        return (f"[{'#' * filled}{'.' * (width - filled)}] {finished}/{self.total} lines "
+        return (f"{bar(finished, self.total, 24)} {finished}/{self.total} lines "
                 f"({self.done} done, {self.skipped} skipped, {self.failed} failed) | {rate:.2f} lines/s, "
                 f"{self.audio_s / elapsed:.1f} audio-s/s | elapsed {format_seconds(elapsed)} left {format_seconds(left)}")
 

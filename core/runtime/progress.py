@@ -1,4 +1,4 @@
-"""A log-friendly progress bar: one line every few seconds with rate and time left."""
+"""Progress lines for long work (training steps, batch lines): the bar and the clock they all draw with."""
 from __future__ import annotations
 
 import time
@@ -13,7 +13,15 @@ def format_seconds(s: float) -> str:
     return f"{s // 3600:d}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
+def bar(done: int, total: int, width: int = 20) -> str:
+    """[####....] for `done` of `total`."""
+    filled = int(width * done / max(total, 1))
+    return f"[{'#' * filled}{'.' * (width - filled)}]"
+
+
 class Progress:
+    """A log-friendly progress line (training): one line every `every_s` seconds with rate and time left."""
+
     def __init__(self, name: str, total: int, done: int = 0, log: Callable[[str], None] = print,
                  every_s: float = 15.0):
         self.name, self.total, self.log, self.every_s = name, total, log, every_s
@@ -27,8 +35,6 @@ class Progress:
         self.last = now
         rate = (done - self.start_done) / max(now - self.t0, 1e-9)
         left = (self.total - done) / rate if rate > 0 else float("inf")
-        filled = int(20 * done / max(self.total, 1))
         extra = " ".join(f"{k} {v:.4g}" for k, v in (values or {}).items())
-        eta = format_seconds(left)
-        self.log(f"{self.name} [{'#' * filled}{'.' * (20 - filled)}] {done}/{self.total} "
-                 f"{rate:.1f}/s left {eta} {extra}")
+        self.log(f"{self.name} {bar(done, self.total)} {done}/{self.total} {rate:.1f}/s "
+                 f"left {format_seconds(left)} {extra}")
