@@ -33,8 +33,8 @@ import hashlib
 import json
 import math
 import os
+import platform
 import re
-import socket
 import sys
 import threading
 import time
@@ -457,7 +457,7 @@ def claim_lines(out: Path, index: int = 0, count: int = 1) -> FileLock:
                                 "another --out; for more cores use --workers N, for cluster jobs --shard i/N")
             probe.release()
         mine = try_lock(folder / f"{shard_name(index, count)}.lock",
-                        {"pid": os.getpid(), "host": socket.gethostname(),
+                        {"pid": os.getpid(), "host": platform.node(),
                          "started": time.strftime("%Y-%m-%d %H:%M:%S")})
         assert mine is not None, "checked above, under the guard"
         return mine
