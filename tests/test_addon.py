@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import soundfile as sf
+from blender_helpers import add_head, add_strip, generate, keyed
 
 bpy = pytest.importorskip("bpy")
 
@@ -19,37 +20,6 @@ SAMPLE = ROOT / "samples" / "sample_line.wav"
 
 
 pytestmark = pytest.mark.usefixtures("addon")
-
-
-def add_head():
-    bpy.ops.voice2face.add_template_head()
-    return bpy.data.objects["V2F_Head"]
-
-
-def add_strip(scene, path, start=1, name="line"):
-    se = scene.sequence_editor_create()
-    strip = se.strips.new_sound(name, str(path), 1, start)
-    se.active_strip = strip
-    return strip
-
-
-def generate(obj=None, **kw):
-    obj = obj if obj is not None else bpy.context.view_layer.objects.active
-    with bpy.context.temp_override(object=obj, active_object=obj, selected_objects=[obj] if obj else []):
-        return bpy.ops.voice2face.generate_lipsync(**kw)
-
-
-def keyed(idb):
-    """{(data_path, index): (frames, values)} of the datablock's assigned slot."""
-    from bpy_extras import anim_utils
-    ad = idb.animation_data
-    cb = anim_utils.action_get_channelbag_for_slot(ad.action, ad.action_slot)
-    out = {}
-    for fc in cb.fcurves:
-        co = np.empty(2 * len(fc.keyframe_points), np.float32)
-        fc.keyframe_points.foreach_get("co", co)
-        out[(fc.data_path, fc.array_index)] = (co[0::2], co[1::2])
-    return out
 
 
 def face_rig_from_keys(head, rig):

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import soundfile as sf
+from blender_helpers import add_head, add_strip
 
 bpy = pytest.importorskip("bpy")
 
@@ -173,18 +174,6 @@ def scene(bundle):
     sc.render.fps, sc.render.fps_base = 24, 1.0
     sc.voice2face.bundle_dir = str(bundle)
     return sc
-
-
-def add_head():
-    bpy.ops.voice2face.add_template_head()
-    return bpy.data.objects["V2F_Head"]
-
-
-def add_strip(scene, path, start=1, name="line"):
-    se = scene.sequence_editor_create()
-    strip = se.strips.new_sound(name, str(path), 1, start)
-    se.active_strip = strip
-    return strip
 
 
 def generate(obj, **kw):

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from blender_helpers import keyed
 
 bpy = pytest.importorskip("bpy")
 
@@ -67,21 +68,6 @@ def generate(head, **kw):
     bpy.context.scene.voice2face.head = head
     with bpy.context.temp_override(object=head, active_object=head, selected_objects=[head]):
         return bpy.ops.voice2face.generate_lipsync(**kw)
-
-
-def keyed(idb):
-    """{(data_path, index): (frames, values)} of the datablock's assigned slot; {} if it has no Action."""
-    from bpy_extras import anim_utils
-    ad = idb.animation_data
-    if ad is None or ad.action is None:
-        return {}
-    cb = anim_utils.action_get_channelbag_for_slot(ad.action, ad.action_slot)
-    out = {}
-    for fc in cb.fcurves:
-        co = np.empty(2 * len(fc.keyframe_points), np.float32)
-        fc.keyframe_points.foreach_get("co", co)
-        out[(fc.data_path, fc.array_index)] = (co[0::2], co[1::2])
-    return out
 
 
 def shape_curves(obj):

@@ -5,6 +5,7 @@ from unittest import mock
 
 import numpy as np
 import pytest
+from blender_helpers import FakeWindowManager, add_head
 
 bpy = pytest.importorskip("bpy")
 
@@ -15,11 +16,6 @@ SAMPLE = ROOT / "samples" / "sample_line.wav"  # 3.7 s: above MODAL_MIN_SECONDS
 
 
 pytestmark = pytest.mark.usefixtures("addon")
-
-
-def add_head():
-    bpy.ops.voice2face.add_template_head()
-    return bpy.data.objects["V2F_Head"]
 
 
 def add_strip(scene, name, start, channel=1, path=SAMPLE):
@@ -54,30 +50,6 @@ def played(head, rig, frames):
                if c == channels.JAW_CHANNEL else keys[c].value for c in channels.FACE_CHANNELS]
         out.append(row)
     return np.array(out)
-
-
-class FakeWindowManager:
-    def __init__(self):
-        self.calls = []
-
-    def event_timer_add(self, step, window=None):
-        self.calls.append("timer_add")
-        return "timer"
-
-    def event_timer_remove(self, timer):
-        self.calls.append("timer_remove")
-
-    def modal_handler_add(self, op):
-        self.calls.append("modal_handler_add")
-
-    def progress_begin(self, lo, hi):
-        self.calls.append(("progress_begin", hi))
-
-    def progress_update(self, value):
-        self.calls.append(("progress", value))
-
-    def progress_end(self):
-        self.calls.append("progress_end")
 
 
 def drive(op_cls, head, props, events, wait_for_worker=False):

@@ -473,39 +473,14 @@ def test_rig_correction_fit_recovers_gain_and_offset():
     assert np.allclose(mid.bias, c.bias / 2) and np.allclose(mid.gain, (c.gain + 1) / 2)
 
 
-class _FakeWindowManager:
-    """The window manager calls of the modal path, recorded (headless Blender has no window)."""
-
-    def __init__(self):
-        self.calls = []
-
-    def event_timer_add(self, step, window=None):
-        self.calls.append("timer_add")
-        return "timer"
-
-    def event_timer_remove(self, timer):
-        self.calls.append("timer_remove")
-
-    def modal_handler_add(self, op):
-        self.calls.append("modal_handler_add")
-
-    def progress_begin(self, lo, hi):
-        self.calls.append(("progress_begin", hi))
-
-    def progress_update(self, value):
-        self.calls.append(("progress", value))
-
-    def progress_end(self):
-        self.calls.append("progress_end")
-
-
 def _modal_run(head, steps, events):
     """Drive Optimize Style's UI path (invoke, then modal per event) as Blender's event loop would:
     the operator's own methods on a stand-in instance, with a window manager that records."""
     from types import SimpleNamespace
 
+    from blender_helpers import FakeWindowManager
     from voice2face.operators.style import VOICE2FACE_OT_optimize_style as Op
-    wm, status = _FakeWindowManager(), []
+    wm, status = FakeWindowManager(), []
 
     class Context:  # the real context, with the window-only parts a UI would have
         window, window_manager, screen = object(), wm, SimpleNamespace(areas=[])
