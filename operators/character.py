@@ -304,15 +304,6 @@ def fitted_character(context, head: bpy.types.Object | None) -> Fitted | None:
 
 # ------------------------------------------------------------------------------ operators
 
-def _head(context):
-    settings = getattr(context.scene, "voice2face", None)
-    head = getattr(settings, "head", None) or context.active_object
-    if head is None or head.type != "MESH":
-        what = "nothing is selected" if head is None else f"'{head.name}' is a {head.type.lower()}"
-        raise cf.CharacterFitError(f"No head to fit: {what}. Select the character's head mesh")
-    return head
-
-
 def _errors():
     from ..weights_io.character import CharacterFileError
     return (cf.CharacterFitError, CharacterFileError, LookupError)
@@ -337,7 +328,7 @@ class VOICE2FACE_OT_fit_character(bpy.types.Operator):
 
     def _prepare(self, context):
         self._t0 = time.perf_counter()
-        self._head_obj = _head(context)
+        self._head_obj = targets.require_head(context, "fit")
         rig, _ = gather_rig(context, self._head_obj)
         try:
             lm = landmarks_for(rig, self._head_obj)
@@ -462,7 +453,7 @@ class VOICE2FACE_OT_detect_landmarks(bpy.types.Operator):
 
     def execute(self, context):
         try:
-            head = _head(context)
+            head = targets.require_head(context, "fit")
             rig, _ = gather_rig(context, head)
             lm = cf.detect_landmarks(rig)
         except _errors() as err:

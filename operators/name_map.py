@@ -25,11 +25,6 @@ class VOICE2FACE_PG_map_row(bpy.types.PropertyGroup):
                         description="The control moves Gain x the channel's value (rows on one control add up)")
 
 
-def _head(context) -> bpy.types.Object | None:
-    head = context.scene.voice2face.head or context.active_object
-    return head if head is not None and head.type == "MESH" else None
-
-
 class VOICE2FACE_OT_fill_name_map(bpy.types.Operator):
     """Fill the head's Name Map from the naming convention found on its keys; rows already there are kept,
     and channels the head lacks get an empty row to fill in"""
@@ -40,10 +35,10 @@ class VOICE2FACE_OT_fill_name_map(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return context.scene is not None and hasattr(context.scene, "voice2face") and _head(context) is not None
+        return context.scene is not None and targets.chosen_head(context) is not None
 
     def execute(self, context):
-        head = _head(context)
+        head = targets.chosen_head(context)
         if head.library is not None:
             self.report({"ERROR"}, f"'{head.name}' is linked from a library: make it local to give it a Name Map")
             return {"CANCELLED"}
@@ -79,7 +74,7 @@ class VOICE2FACE_OT_add_name_map_row(bpy.types.Operator):
         return VOICE2FACE_OT_fill_name_map.poll(context)
 
     def execute(self, context):
-        head = _head(context)
+        head = targets.chosen_head(context)
         if self.channel not in name_map.CHANNELS:
             self.report({"ERROR"}, f"'{self.channel}' is not one of the model's channels: "
                                    f"{', '.join(name_map.CHANNELS)}")
@@ -99,11 +94,11 @@ class VOICE2FACE_OT_remove_name_map_row(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        head = _head(context) if VOICE2FACE_OT_fill_name_map.poll(context) else None
+        head = targets.chosen_head(context) if VOICE2FACE_OT_fill_name_map.poll(context) else None
         return head is not None and 0 <= head.voice2face_map_index < len(head.voice2face_map)
 
     def execute(self, context):
-        head = _head(context)
+        head = targets.chosen_head(context)
         head.voice2face_map.remove(head.voice2face_map_index)
         head.voice2face_map_index = min(head.voice2face_map_index, len(head.voice2face_map) - 1)
         return {"FINISHED"}

@@ -15,17 +15,10 @@ from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from . import modal
 
-_ERRORS: tuple = ()
-
-
 def _errors() -> tuple:
-    """The exceptions that mean 'bad input, say why' (torch-dependent modules load on first use)."""
-    global _ERRORS
-    if not _ERRORS:
-        from ..core.runtime.audio import AudioError
-        from ..weights_io.bundle import BundleError
-        _ERRORS = (LookupError, AudioError, BundleError, ValueError)
-    return _ERRORS
+    """Generate's bad-input errors, and the ValueErrors of reference clips and preset files."""
+    from .generate import errors
+    return errors() + (ValueError,)
 
 
 def _poll(context) -> bool:

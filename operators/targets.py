@@ -90,13 +90,29 @@ def find_tongue(head: bpy.types.Object, rig: bpy.types.Object | None) -> bpy.typ
     return None
 
 
-def character_from(settings, context) -> Character:
-    """The head from the panel (or the active object), its tongue and armature (set, or found)."""
-    head = settings.head or context.active_object
+def _named_or_active(context) -> bpy.types.Object | None:
+    settings = getattr(context.scene, "voice2face", None)
+    return getattr(settings, "head", None) or context.active_object
+
+
+def chosen_head(context) -> bpy.types.Object | None:
+    """The head the Voice2Face panel names, else the active object; None unless it is a mesh."""
+    head = _named_or_active(context)
+    return head if head is not None and head.type == "MESH" else None
+
+
+def require_head(context, to: str, hint: str = "") -> bpy.types.Object:
+    """`chosen_head`, or a LookupError that says what is chosen instead and what to do."""
+    head = _named_or_active(context)
     if head is None or head.type != "MESH":
         what = "nothing is selected" if head is None else f"'{head.name}' is {article(head.type.lower())}"
-        raise LookupError(f"No head to animate: {what}. Select the character's head mesh "
-                          "(or add one with Add Template Head) and set it in the Voice2Face panel")
+        raise LookupError(f"No head to {to}: {what}. Select the character's head mesh{hint}")
+    return head
+
+
+def character_from(settings, context) -> Character:
+    """The head from the panel (or the active object), its tongue and armature (set, or found)."""
+    head = require_head(context, "animate", " (or add one with Add Template Head) and set it in the Voice2Face panel")
     rig = settings.rig or find_rig(head)
     tongue = settings.tongue if settings.head in (None, head) else None
     return Character(head, tongue or find_tongue(head, rig), rig)

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import bpy
 
+from ..operators.targets import chosen_head
+
 
 class _Sidebar:
     """Where every Voice2Face panel lives: 3D View › Sidebar › Voice2Face."""
@@ -112,8 +114,8 @@ class VOICE2FACE_PT_name_map(_SubPanel, bpy.types.Panel):
 
     def draw(self, context):
         layout = self.layout
-        head = context.scene.voice2face.head or context.active_object
-        if head is None or head.type != "MESH":
+        head = chosen_head(context)
+        if head is None:
             layout.label(text="Select the head mesh", icon="INFO")
             return
         if not len(head.voice2face_map):
@@ -213,8 +215,8 @@ class VOICE2FACE_PT_character(_SubPanel, bpy.types.Panel):
         from ..operators.character import FIT_INFO_PROP, FIT_PROP
         from ..core.runtime.character_fit import LANDMARKS
         layout = self.layout
-        head = context.scene.voice2face.head or context.active_object
-        if head is None or head.type != "MESH":
+        head = chosen_head(context)
+        if head is None:
             layout.label(text="Select the character's head mesh", icon="INFO")
             return
         box = layout.box().column(align=True)
