@@ -15,6 +15,7 @@ from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from . import modal
 
+
 def _errors() -> tuple:
     """Generate's bad-input errors, and the ValueErrors of reference clips and preset files."""
     from .generate import errors
