@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -29,12 +28,11 @@ from pathlib import Path
 import numpy as np
 
 os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="v2f-bench-blender-"))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import eval_sets  # noqa: E402  (links the checkout as `voice2face`)
 
 import bpy  # noqa: E402
 
 import voice2face  # noqa: E402
+from voice2face.bench import eval_sets  # noqa: E402
 from voice2face.core.head.channels import FACE_CHANNELS  # noqa: E402
 from voice2face.core.runtime import character_fit as cf  # noqa: E402
 from voice2face.core.runtime.lines import line_curves  # noqa: E402
@@ -292,6 +290,39 @@ def contact_sheet(head, fit, model, style, line, out: Path) -> list[str]:
     return captions
 
 
+def teeth_follow_jaw(head: bpy.types.Object) -> str:
+    """Generate Lip Sync on the fitted head for the sample line, as a user clicks it, and compare the jawOpen
+    keyed on each mesh that shares the head's keys (teeth, beard) with the head's own."""
+    from bpy_extras import anim_utils
+
+    scene = bpy.context.scene
+    se = scene.sequence_editor_create()
+    se.active_strip = se.strips.new_sound("sample_line", str(ROOT / "samples" / "sample_line.wav"), 1, 1)
+    select_only(head)
+    with bpy.context.temp_override(object=head, active_object=head, selected_objects=[head]):
+        bpy.ops.voice2face.generate_lipsync()
+
+    def jaw(obj):
+        ad = obj.data.shape_keys.animation_data
+        cb = anim_utils.action_get_channelbag_for_slot(ad.action, ad.action_slot) if ad and ad.action else None
+        fc = cb.fcurves.find('key_blocks["jawOpen"].value') if cb else None
+        if fc is None:
+            return None
+        co = np.empty(2 * len(fc.keyframe_points), np.float32)
+        fc.keyframe_points.foreach_get("co", co)
+        return co[1::2]
+
+    own = jaw(head)
+    out = []
+    for obj in bpy.data.objects:
+        keys = obj.data.shape_keys if obj.type == "MESH" and obj is not head else None
+        if keys is not None and "jawOpen" in keys.key_blocks:
+            theirs = jaw(obj)
+            out.append(f"{obj.name} " + ("not keyed" if theirs is None else
+                                         f"max |jawOpen - head's| {float(np.abs(theirs - own).max()):.1e}"))
+    return (f"{len(own)} frames, head jawOpen up to {float(own.max()):.2f}; " + "; ".join(out))
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sheet", default=str(ROOT / "data" / "character_fit_sheet.png"))
@@ -305,7 +336,7 @@ def main(argv=None) -> None:
     cache, rows, fits = {}, [], []
 
     heads = set(args.heads.split(","))
-    solvers, sweep, captions = [], [], []
+    solvers, sweep, captions, teeth = [], [], [], ""
     fresh_scene()
     rows.append(run_head("template head, keyed by name (today)", None, model, style, all_lines, cache))
     if "template" in heads:
@@ -333,6 +364,7 @@ def main(argv=None) -> None:
                              f"meet {r['meet_bilabial']:.3f}, agree {r['agree_default']:.3f}, worst cross "
                              f"{r['worst_cross_mm']:.2f} mm")
         captions = contact_sheet(head, fit, model, style, all_lines[-1], Path(args.sheet))
+        teeth = teeth_follow_jaw(head)
     if "visemes" in heads:
         fresh_scene()
         head = import_avatar()
@@ -363,6 +395,8 @@ def main(argv=None) -> None:
     if sweep:
         print("\nInput noise sigma of the avatar's Mesh2Rig (each a fresh fit):")
         print("\n".join(sweep))
+    if teeth:
+        print(f"\nTeeth follow the jaw (the fitted avatar, Generate Lip Sync on the sample line): {teeth}")
     print(f"\nContact sheet {args.sheet}:")
     for c in captions:
         print(f"  {c}")

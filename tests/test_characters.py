@@ -321,9 +321,7 @@ def test_the_batch_keys_through_the_same_name_map(scene):
 
 
 def _preview():
-    import sys
-    sys.path.insert(0, str(ROOT / "scripts"))
-    import preview
+    from voice2face.scripts import preview
     return preview
 
 
