@@ -179,7 +179,7 @@ def build_sets(corpus_dir: Path, data, model, gen_minutes: float, gt_frames: int
             if sum(map(len, gen)) >= budget:
                 break
             u = val[i]
-            feats, windows = speech_inputs(audio.load_audio(corpus_dir / "utt" / f"{u.uid}.wav"), model.stats)
+            feats, windows = speech_inputs(audio.load_audio(corpus_dir / "utt" / f"{u.uid}.wav"), model.stats, model.face.cfg)
             off = decode_offsets(model.face, feats, windows, z).numpy()
             if len(off) != u.n_frames:
                 raise RuntimeError(f"{u.uid}: the cVAE gave {len(off)} frames, the utterance has {u.n_frames}")
@@ -247,7 +247,7 @@ def main(argv: list[str] | None = None) -> None:
     sigmas = [float(s) for s in args.sigmas.split(",") if s.strip()]
     model = load_bundle(args.bundle)
     t0 = time.perf_counter()
-    data = load_corpus(args.corpus)
+    data = load_corpus(args.corpus, model.face.cfg)
     load_s = time.perf_counter() - t0
     x, y, sets = build_sets(args.corpus, data, model, args.gen_minutes, args.gt_frames, log=print)
     t0 = time.perf_counter()

@@ -28,7 +28,7 @@ def neutral_lines(corpus: Path, model: Voice2FaceModel) -> list[Utterance]:
     """The corpus's neutral held-out lines, normalized as training normalized them."""
     index = json.loads((corpus / "index.json").read_text())
     neutral = set(index["split"]["val_neutral"])
-    lines = [load_utterance(corpus / "utt" / f"{e['id']}.npz") for e in index["utterances"] if e["speaker"] in neutral]
+    lines = [load_utterance(corpus / "utt" / f"{e['id']}.npz", model.face.cfg) for e in index["utterances"] if e["speaker"] in neutral]
     for u in lines:
         u.feats = model.stats.apply(u.feats).astype(np.float32)
         u.face = rig.face_offsets(u.face_rig) / model.face_scale

@@ -29,14 +29,16 @@ import numpy as np
 import torch
 from voice2face.bench import eval_sets
 from voice2face.bench.eval_lipsync import Tally
-from voice2face.core.runtime import audio, features
+from voice2face.core.runtime import audio, features, inference, speech_encoder
 from voice2face.core.runtime.models import (
     CVAEConfig,
-    FrequencyStack,
     TimeStack,
+    front_end,
     init_leaky,
 )
 from voice2face.core.training import metrics
+from voice2face.core.training.cli import cvae_config
+from voice2face.core.training.dataset import encoded_path
 
 ROOT = Path(__file__).resolve().parents[1]
 THRESHOLDS = (0.2, 0.3, 0.4, 0.5)
@@ -52,7 +54,7 @@ class Probe(torch.nn.Module):
 
     def __init__(self, cfg: CVAEConfig):
         super().__init__()
-        self.freq, self.time = FrequencyStack(cfg), TimeStack(cfg, 0)
+        self.freq, self.time = front_end(cfg), TimeStack(cfg, 0)
         self.lstm = torch.nn.LSTM(cfg.time_channels, cfg.lstm_hidden, batch_first=True)
         self.hidden = torch.nn.Sequential(torch.nn.Linear(cfg.lstm_hidden, cfg.fc_hidden), torch.nn.LeakyReLU(0.2))
         init_leaky(self)
@@ -68,15 +70,14 @@ class Probe(torch.nn.Module):
         return self.out(self.hidden(self.lstm(ctx)[0][:, -1])).reshape(u, rows - self.context + 1)
 
 
-def raw_clip(samples: np.ndarray, phones: list) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Utterance-normalized bin features (not yet standardized), windows and frame labels, as training loads them."""
-    feats, offset = features.padded_bin_features(samples)
-    n = features.frame_count(len(samples))
-    speech, positive = metrics.frame_labels(phones, n)
-    return features.normalize_utterance(feats), features.window_indices(n, offset), speech, positive
+def raw_clip(samples: np.ndarray, phones: list, cfg: CVAEConfig, encoded: np.ndarray | None = None) -> Clip:
+    """The front end's features (not yet standardized), windows and frame labels, as training loads them."""
+    feats, windows = inference.raw_speech_inputs(samples, cfg, encoded)
+    speech, positive = metrics.frame_labels(phones, features.frame_count(len(samples)))
+    return feats.astype(np.float32), windows, speech, positive
 
 
-def load_training(folder: Path, gold_only: bool, keep: float) -> tuple[list[Clip], list[dict]]:
+def load_training(folder: Path, gold_only: bool, keep: float, cfg: CVAEConfig) -> tuple[list[Clip], list[dict]]:
     """Training lines of the corpus (held-out speakers left out), with their index entries."""
     index = json.loads((folder / "index.json").read_text())
     held_out = set(index["split"]["val"])
@@ -88,7 +89,9 @@ def load_training(folder: Path, gold_only: bool, keep: float) -> tuple[list[Clip
             continue
         d = np.load(folder / "utt" / f"{e['id']}.npz")
         phones = list(zip(d["phones_start"].tolist(), d["phones_end"].tolist(), d["phones"].tolist()))
-        clips.append(raw_clip(audio.load_audio(folder / "utt" / f"{e['id']}.wav"), phones))
+        cached = encoded_path(folder / "utt" / f"{e['id']}.npz", cfg.front_end)
+        encoded = np.load(cached).astype(np.float32) if cached.exists() else None
+        clips.append(raw_clip(audio.load_audio(folder / "utt" / f"{e['id']}.wav"), phones, cfg, encoded))
         meta.append(e)
     return clips, meta
 
@@ -168,20 +171,28 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--gold-only", action="store_true", help="train on the gold (TTS) lines only")
     ap.add_argument("--keep", type=float, default=1.0, help="train on this share of the lines (a fixed draw)")
+    ap.add_argument("--front-end", default="mfcc_ssc", choices=("mfcc_ssc", *speech_encoder.ENCODERS),
+                    help="what the probe hears (an encoder's corpus frames are cached by ./dev train)")
     args = ap.parse_args(argv)
+    cfg = cvae_config(args.front_end, 1)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     t0 = time.time()
-    raw, meta = load_training(args.corpus, args.gold_only, args.keep)
+    raw, meta = load_training(args.corpus, args.gold_only, args.keep, cfg)
     if not raw:
         raise SystemExit(f"{args.corpus}: no training lines (build the corpus with ./dev train first)")
     stats = features.FeatureStats.fit([c[0] for c in raw])
     train = [(stats.apply(f, inplace=True), w, s, y) for f, w, s, y in raw]
     sets: dict[str, list[Clip]] = {}
-    for name in ("tts", "real"):
+    for name in ("tts", "real", "langs"):
         items = eval_sets.load(name)
         items = eval_sets.quick_subset(items) if name == "tts" else items
-        sets[name] = [(stats.apply(f), w, s, y) for f, w, s, y in (raw_clip(it.samples, it.phones) for it in items)]
+        clips = [(stats.apply(f), w, s, y) for f, w, s, y in (raw_clip(it.samples, it.phones, cfg) for it in items)]
+        if name == "langs":  # one row per language: the product is judged on languages it never heard
+            for lang in sorted({it.speaker for it in items}):
+                sets[f"langs {lang}"] = [c for c, it in zip(clips, items) if it.speaker == lang]
+        else:
+            sets[name] = clips
     for quality in ("gold", "silver"):
         pick = [i for i in np.random.default_rng(9).permutation(len(train)) if meta[i]["quality"] == quality]
         if pick:
@@ -193,7 +204,7 @@ def main(argv: list[str] | None = None) -> None:
         scores = "  ".join(f"{name} {frame_f1(model, clips)[0]:.3f}" for name, clips in sets.items())
         print(f"step {step:5d}  loss {loss:.3f}  {seconds:4.0f} s  frame F1: {scores}", flush=True)
 
-    model = train_probe(train, CVAEConfig(out_dim=1), args.steps, args.lr, args.chunks, rng, report)
+    model = train_probe(train, cfg, args.steps, args.lr, args.chunks, rng, report)
     print_table(model, sets, train, meta)
 
 

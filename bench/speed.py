@@ -96,7 +96,7 @@ def per_frame_curves(model, samples: np.ndarray, z: np.ndarray, timings: dict, l
     from voice2face.core.runtime.lip_seals import sealed
 
     t = time.process_time()
-    feats, windows = speech_inputs(samples, model.stats)
+    feats, windows = speech_inputs(samples, model.stats, model.face.cfg)
     timings["features"] = timings.get("features", 0.0) + time.process_time() - t
     k = model.face.cfg.context
     n_frames = windows.shape[0] - (k - 1)

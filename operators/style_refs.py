@@ -136,7 +136,7 @@ def reference_clip(context, ref, model, index: int = 0, neutral_z: np.ndarray | 
         i = channels.FACE_CHANNELS.index(name)
         values[:, i] = [fc.evaluate(float(f)) / scale for f in scene_f]
     values = np.clip(values, 0.0, 1.0)
-    clip = clip_from_rig(samples, model.stats, values, t0, model.face_scale)
+    clip = clip_from_rig(samples, model, values, t0)
     return ReferenceClip(clip, label, len(values), len(curves), filled, samples, t0, values)
 
 

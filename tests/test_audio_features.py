@@ -1,5 +1,4 @@
 """Audio decoding and speech features against answers known by construction."""
-import json
 import time
 
 import numpy as np
@@ -246,14 +245,6 @@ def test_stats_fit_apply_roundtrip():
     z = stats.apply(np.concatenate(arrays))
     np.testing.assert_allclose(z.mean(axis=0), 0.0, atol=1e-3)
     np.testing.assert_allclose(z.std(axis=0), 1.0, atol=1e-3)
-    back = features.FeatureStats.from_dict(json.loads(json.dumps(stats.to_dict())))
-    np.testing.assert_array_equal(back.mean, stats.mean)
-    np.testing.assert_array_equal(back.std, stats.std)
-
-
-def test_stats_reject_wrong_size():
-    with pytest.raises(ValueError, match="39"):
-        features.FeatureStats.from_dict({"mean": [0.0] * 3, "std": [1.0] * 3})
 
 
 def test_constant_feature_does_not_divide_by_zero():

@@ -207,7 +207,7 @@ def test_one_command_makes_a_bundle_with_every_preset(tmp_path, monkeypatch):
 
     monkeypatch.setattr(corpus, "labeller", lambda source: type("L", (), {"labelled_clips": staticmethod(fake_clips)}))
     work = tmp_path / "train"
-    train_cli.main(["--work", str(work), "--minutes", "3", "--real", "queen:0.1", "--face-steps", "3",
+    train_cli.main(["--work", str(work), "--minutes", "6", "--real", "queen:0.1", "--face-steps", "3",
                     "--tongue-steps", "3", "--m2r-steps", "3", "--preset-steps", "2"])
     model = load_bundle(work / "bundle")
     assert set(model.presets) == {"neutral", *STYLE_PRESETS} and set(model.preset_corrections) == set(STYLE_PRESETS)

@@ -32,7 +32,7 @@ def split_sample():
 # ---------------------------------------------------------------------------- core (no bpy)
 def test_fast_loss_equals_the_reference_decoder_path(tiny_model):
     a, _ = split_sample()
-    feats, windows = speech_inputs(a, tiny_model.stats)
+    feats, windows = speech_inputs(a, tiny_model.stats, tiny_model.face.cfg)
     n = windows.shape[0] - 2
     target = torch.randn(n, tiny_model.face.cfg.out_dim)
     clip = latent.slice_clip(feats, windows, 5, target[5:40])
@@ -53,13 +53,13 @@ def test_optimization_recovers_a_known_style_on_unseen_audio(tiny_model):
     generates closer to z*'s output than z = 0 does (the paper's NLO ablation, in miniature)."""
     a, b = split_sample()
     z_star = np.array([1.0, -0.8, 0.6, 0.9], np.float32)
-    feats, windows = speech_inputs(a, tiny_model.stats)
+    feats, windows = speech_inputs(a, tiny_model.stats, tiny_model.face.cfg)
     with torch.no_grad():
         target = decode_offsets(tiny_model.face, feats, windows, torch.from_numpy(z_star))
     clips = [latent.slice_clip(feats, windows, 0, target[:50]), latent.slice_clip(feats, windows, 50, target[50:])]
     res = latent.optimize_latent(tiny_model.face, clips, steps=120)
     assert res.mse_after < 0.5 * res.mse_zero
-    fb, wb = speech_inputs(b, tiny_model.stats)
+    fb, wb = speech_inputs(b, tiny_model.stats, tiny_model.face.cfg)
     with torch.no_grad():
         want = decode_offsets(tiny_model.face, fb, wb, torch.from_numpy(z_star))
         err_opt = float(((decode_offsets(tiny_model.face, fb, wb, torch.from_numpy(res.z)) - want) ** 2).mean())
@@ -70,7 +70,7 @@ def test_optimization_recovers_a_known_style_on_unseen_audio(tiny_model):
 
 def test_cancel_stops_early_and_keeps_z(tiny_model):
     a, _ = split_sample()
-    feats, windows = speech_inputs(a, tiny_model.stats)
+    feats, windows = speech_inputs(a, tiny_model.stats, tiny_model.face.cfg)
     clip = latent.slice_clip(feats, windows, 0, torch.zeros(30, tiny_model.face.cfg.out_dim))
     res = latent.optimize_latent(tiny_model.face, [clip], steps=100, progress=lambda step, mse: step < 4)
     assert res.cancelled and res.steps == 5

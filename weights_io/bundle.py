@@ -17,7 +17,7 @@ from safetensors.torch import load_file, save_file
 
 from ..core.head import channels
 from ..core.head.template_head import active_vertices, fingerprint, template_head
-from ..core.runtime import features
+from ..core.runtime import features, speech_encoder
 from ..core.runtime.files import VERSION_KEY, FileFormatError, JsonObject, read_json_file, write_atomic
 from ..core.runtime.inference import Voice2FaceModel
 from ..core.runtime.models import CVAE, CVAEConfig, FaceMesh2Rig
@@ -107,8 +107,11 @@ def load_bundle(folder: str | Path = BUNDLED) -> Voice2FaceModel:
     m2r_cfg = {"in_dim": m2r.integer("in_dim", lo=1), "n_channels": m2r.integer("n_channels", lo=1),
                "hidden": m2r.integer("hidden", lo=1, hi=MAX_WIDTH)}
     _check_dims(manifest, face_cfg, tongue_cfg, m2r_cfg)
+    if tongue_cfg.front_end != face_cfg.front_end:
+        raise manifest.fail("tongue_cvae", f"hears {tongue_cfg.front_end} but the face cVAE hears {face_cfg.front_end}; "
+                                           "both must hear the same speech features")
     st = manifest.object("feature_stats")
-    stats = features.FeatureStats(st.numbers("mean", features.N_FEATURES), st.numbers("std", features.N_FEATURES))
+    stats = features.FeatureStats(st.numbers("mean", face_cfg.n_features), st.numbers("std", face_cfg.n_features))
     if not np.all(stats.std > 0):
         raise st.fail("std", "holds zero or negative deviations")
     scales = [manifest.number(k, lo=0.0) for k in ("face_offset_scale", "tongue_offset_scale")]
@@ -143,12 +146,18 @@ def _cvae_config(manifest: JsonObject, key: str) -> CVAEConfig:
     unknown = sorted(set(cfg.keys()) - set(known))
     if unknown:
         raise cfg.fail(unknown[0], f"is not a {key} setting (they are {', '.join(known)}); re-export the bundle")
+    sizes = {name: f for name, f in known.items() if name != "front_end"}
     values = {name: cfg.integer(name, lo=1, hi=None if name == "out_dim" else MAX_WIDTH) if name in cfg or f.default is dataclasses.MISSING
-              else f.default for name, f in known.items()}
-    if values["n_features"] != features.N_FEATURES:
-        raise cfg.fail("n_features", f"is {values['n_features']}; this add-on computes {features.N_FEATURES} "
+              else f.default for name, f in sizes.items()}
+    front_end = cfg.string("front_end", "mfcc_ssc")
+    heard = {"mfcc_ssc": features.N_FEATURES, **{k: e.dim for k, e in speech_encoder.ENCODERS.items()}}
+    if front_end not in heard:
+        raise cfg.fail("front_end", f"is {front_end!r}, a speech encoder this add-on does not carry (it hears "
+                                    f"{', '.join(heard)}); use a bundle trained on one of those")
+    if values["n_features"] != heard[front_end]:
+        raise cfg.fail("n_features", f"is {values['n_features']}; this add-on's {front_end} gives {heard[front_end]} "
                                      "speech features")
-    return CVAEConfig(**values)
+    return CVAEConfig(front_end=front_end, **values)
 
 
 def _read_corrections(manifest: JsonObject, presets: dict) -> dict:
@@ -193,7 +202,8 @@ def _read_tensors(path: Path) -> dict[str, torch.Tensor]:
         raise BundleError(f"{path}: missing; a Voice2Face bundle is a folder with {MANIFEST} and {TENSORS}")
     with open(path, "rb") as f:
         head = f.read(16)
-    if head[:1] == b"\x80" or head[:2] == b"PK":
+    # safetensors: an 8-byte header length, then the JSON header; its first byte can be 0x80 too
+    if head[8:9] != b"{" and (head[:1] == b"\x80" or head[:2] == b"PK"):
         raise BundleError(f"{path}: is a pickle / torch.save file; Voice2Face only loads safetensors "
                           "(pickles can run code). Convert it with safetensors.torch.save_file")
     try:

@@ -62,7 +62,8 @@ NEUTRAL_SLOTS = (0, 3, 6)  # per voice: these speakers speak with the neutral st
 VAL_SLOTS = (6, 7)  # per voice: held out (one neutral, one styled)
 # espeak-ng: (voice, speakers); the last slot of each voice is a held-out neutral speaker, and
 # voices with 6 speakers also hold out slot 4 (styled); slot 0 is the voice's default setting
-ESPEAK_VOICES = (("en", 6), ("en-us", 6), ("de", 4), ("es", 4), ("fr", 4), ("nl", 4), ("it", 4), ("pt", 4))
+ESPEAK_VOICES = (("en", 6), ("en-us", 6), ("de", 4), ("es", 4), ("fr", 4), ("nl", 4), ("it", 4), ("pt", 4),
+                 *((voice, 3) for voice in espeak.PSEUDO_VOICES))
 SILVER_SHARE = 0.1  # share of TTS training utterances degraded to the silver tier (real speech is the rest)
 AUGMENT_SHARE = 0.6  # share of utterances (train and val) with augmented recording conditions
 WARP_SHARE, WARP_RANGE = 0.5, (0.86, 1.16)  # share of utterances with a vocal-tract warp, and its factors
@@ -603,7 +604,7 @@ def build(out: Path, minutes: float, seed: int = 0, jobs: int = 2,
 
 
 # ---------------------------------------------------------------------------- real speech
-REAL_SOURCES = ("queen", "fillets")  # core/queen.py (English), core/fillets.py (Dutch)
+REAL_SOURCES = {"queen": "acted_english", "fillets": "acted_dutch"}  # source -> its labeller module
 REAL_VAL_SHARE = 0.15  # share of real speakers held out whole
 REAL_NEUTRAL_SHARE = 0.3  # share of real lines performed in the neutral style
 
@@ -633,7 +634,7 @@ def real_job(clip: RealClip, speaker: Speaker, augment_share: float) -> Job:
 def labeller(source: str):
     """The module that finds and labels a real-speech source's lines (`labelled_clips`)."""
     import importlib
-    return importlib.import_module(f".{source}", __package__)
+    return importlib.import_module(f".{REAL_SOURCES[source]}", __package__)
 
 
 def add_real_speech(out: Path, minutes: dict[str, float], seed: int, augment_share: float

@@ -43,7 +43,6 @@ CHARS_UTF8 = 1
 PARAM_RATE, PARAM_VOLUME, PARAM_PITCH, PARAM_RANGE = 1, 2, 3, 4
 
 # ---------------------------------------------------------------------------- voices and text
-LANGS = ("en", "en-us", "de", "es", "fr", "nl", "it", "pt")
 VARIANTS = ("m1", "m2", "m3", "m4", "m5", "m6", "m7", "f1", "f2", "f3", "f4", "f5", "klatt", "klatt2",
             "klatt3", "Andy", "Annie", "Alicia", "Denis", "Diogo", "Gene", "Henrique", "Hugo", "Lee",
             "Marco", "Mario", "Michael", "Mike", "adam", "anika", "belinda", "benjamin", "caleb", "david",
@@ -86,21 +85,72 @@ WORDS = {
 }
 
 
+# Languages without a word list speak pseudo-words: syllables in the language's own spelling, read by
+# espeak-ng's letter-to-sound rules, so the phones, their timing and the prosody are that language's
+# (meaning is not the point). (onsets, vowels, codas); "" is an empty onset or coda.
+# Never Czech or Slovak: they are kept to judge an unseen language.
+SYLLABLES = {
+    "pl": ("p b m w f t d n l s z k g r j ch sz cz dz ż ś pr bl mn st", "a e i o u y ą ę ó", " m n k t ł"),
+    "ru": ("п б м в ф т д н л с з к г р й ш ж ч щ пр бл мн ст", "а е и о у ы я ю э", " м н к т л й"),
+    "uk": ("п б м в ф т д н л с з к г р й ш ж ч пр бл мн", "а е и о у і ї є ю я", " м н к т л й"),
+    "bg": ("п б м в ф т д н л с з к г р й ш ж ч пр бл мн", "а е и о у ъ я ю", " м н к т л"),
+    "hr": ("p b m v f t d n l s z k g r j š ž č ć đ pr bl mn", "a e i o u", " m n k t l j"),
+    "sl": ("p b m v f t d n l s z k g r j š ž č pr bl mn", "a e i o u", " m n k t l j"),
+    "sv": ("p b m v f t d n l s k g r j h sk sj st pr bl", "a e i o u y å ä ö", " m n k t l r"),
+    "nb": ("p b m v f t d n l s k g r j h sk st pr bl", "a e i o u y æ ø å", " m n k t l r"),
+    "is": ("p b m v f t d n l s k g r j h þ st pr bl", "a e i o u y á é í ó ú æ ö", " m n k t l r ð"),
+    "af": ("p b m v f t d n l s k g r j w sk st pr bl", "a e i o u ê ô ie oe", " m n k t l r"),
+    "ro": ("p b m v f t d n l s z k g r ș ț pr bl", "a e i o u ă â î", " m n c t l r"),
+    "ca": ("p b m v f t d n l s z c g r x ll pr bl", "a e i o u à è é ò ó", " m n c t l r"),
+    "eu": ("p b m f t d n l s z k g r x tx tz ts", "a e i o u", " n k t l r z"),
+    "hu": ("p b m v f t d n l s sz z k g r j cs zs ny gy ty", "a e i o u á é í ó ö ő ú ü ű", " m n k t l r"),
+    "et": ("p b m v f t d n l s k g r j h", "a e i o u õ ä ö ü", " m n k t l r s"),
+    "lv": ("p b m v f t d n l s z k g r j š ž č", "a e i o u ā ē ī ū", " m n k t l r s"),
+    "lt": ("p b m v f t d n l s z k g r j š ž č", "a e i o u ą ę į ų ū y ė", " m n k t l r s"),
+    "tr": ("p b m v f t d n l s z k g r y ş ç c h", "a e i o u ı ö ü", " m n k t l r"),
+    "sq": ("p b m v f t d n l s z k g r j sh zh ç xh dh th", "a e i o u y ë", " m n k t l r"),
+    "el": ("π μπ μ β φ τ ντ ν λ σ ζ κ γ ρ χ θ δ πρ", "α ε ι ο ου η ω αι", " ν ς"),
+    "cy": ("p b m f ff t d n l ll s c g r rh h w th dd", "a e i o u w y", " m n c t l r"),
+    "ga": ("p b m f t d n l s c g r bh mh", "a e i o u á é í ó ú", " m n c t l r"),
+    "eo": ("p b m v f t d n l s z k g r j ĉ ŝ ĝ ĵ", "a e i o u", " m n k t l r j"),
+    "id": ("p b m w f t d n l s k g r j c h ny ng", "a e i o u", " m n k t l r ng"),
+    "ms": ("p b m w f t d n l s k g r j c h ny", "a e i o u", " m n k t l r ng"),
+    "sw": ("p b m mb w f t d n nd l s z k g r j ch sh", "a e i o u", ""),
+}
+
+PSEUDO_VOICES = tuple(SYLLABLES)  # their espeak-ng voices are the language codes
+
+
 def lang_of(voice: str) -> str:
     """The word-list / phone-table language of an espeak voice name ("en-us+f2" -> "en")."""
     return voice.split("+")[0].split("-")[0]
 
 
 def make_text(lang: str, rng: np.random.Generator) -> str:
-    """A 4-10 word 'sentence' from the language's word list, sometimes with a comma pause."""
-    words = WORDS[lang]
+    """A 4-10 word 'sentence' from the language's word list (or its pseudo-words), sometimes with a comma pause."""
     n = int(rng.integers(4, 11))
-    picked = [words[int(rng.integers(len(words)))] for _ in range(n)]
+    if lang in WORDS:
+        words = WORDS[lang]
+        picked = [words[int(rng.integers(len(words)))] for _ in range(n)]
+    else:
+        picked = [pseudo_word(lang, rng) for _ in range(n)]
     if n >= 6 and rng.random() < 0.5:
         k = int(rng.integers(2, n - 2))
         picked[k] += ","
     text = " ".join(picked)
     return text[0].upper() + text[1:] + ("?" if rng.random() < 0.15 else ".")
+
+
+def pseudo_word(lang: str, rng: np.random.Generator) -> str:
+    """1-3 syllables in the language's spelling (SYLLABLES)."""
+    onsets, vowels, codas = (part.split(" ") for part in SYLLABLES[lang])
+    syllables = []
+    for _ in range(int(rng.integers(1, 4))):
+        syl = onsets[int(rng.integers(len(onsets)))] + vowels[int(rng.integers(len(vowels)))]
+        if rng.random() < 0.3:
+            syl += codas[int(rng.integers(len(codas)))]
+        syllables.append(syl)
+    return "".join(syllables)
 
 
 # ---------------------------------------------------------------------------- phone mapping

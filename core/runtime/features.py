@@ -158,9 +158,9 @@ def frame_count(n_samples: int) -> int:
     return max(1, math.ceil(n_samples * FPS / SAMPLE_RATE))
 
 
-def _centre_bins(frames: np.ndarray) -> np.ndarray:
-    """Bin nearest to each frame's time (halves round up), in exact integer arithmetic."""
-    per = round(FPS * HOP)  # samples*FPS per bin; 3840 at 30 fps
+def _centre_bins(frames: np.ndarray, hop: int = HOP) -> np.ndarray:
+    """Bin (of `hop` samples) nearest to each frame's time (halves round up), in exact integer arithmetic."""
+    per = round(FPS * hop)  # samples*FPS per bin; 3840 at 30 fps
     return (2 * np.asarray(frames, dtype=np.int64) * SAMPLE_RATE + per) // (2 * per)
 
 
@@ -187,14 +187,15 @@ def padded_bin_features(samples: np.ndarray, chunk: int | None = None) -> tuple[
     return _bin_features_at(samples, -offset * HOP, n_bins, chunk), offset
 
 
-def window_indices(n_frames: int, offset: int) -> np.ndarray:
-    """(n_frames + CONTEXT - 1, WINDOW_BINS) bin indices of the windows of frames -(CONTEXT-1)..n_frames-1.
+def window_indices(n_frames: int, offset: int, hop: int = HOP, window: int = WINDOW_BINS) -> np.ndarray:
+    """(n_frames + CONTEXT - 1, window) bin indices of the windows of frames -(CONTEXT-1)..n_frames-1.
 
     Row r is frame r - (CONTEXT-1); its window is the bins c-32 .. c+31 around the frame's
-    centre bin c. Frame t's model input is rows t .. t+CONTEXT-1.
+    centre bin c (for the 8 ms bins; `hop` and `window` give another front end's). Frame t's model
+    input is rows t .. t+CONTEXT-1.
     """
-    centres = offset + _centre_bins(np.arange(1 - CONTEXT, n_frames))
-    return centres[:, None] + np.arange(-_HALF, _HALF)[None, :]
+    centres = offset + _centre_bins(np.arange(1 - CONTEXT, n_frames), hop)
+    return centres[:, None] + np.arange(-(window // 2), window - window // 2)[None, :]
 
 
 def speech_bins(feats: np.ndarray) -> np.ndarray:
@@ -228,7 +229,7 @@ class FeatureStats:
     def fit(cls, feature_arrays: Sequence[np.ndarray]) -> FeatureStats:
         """Statistics over all bins of all arrays, accumulated without concatenating them."""
         shift = np.asarray(feature_arrays[0], np.float64).mean(axis=0)  # keeps sums of squares precise
-        count, total, squares = 0, np.zeros(N_FEATURES), np.zeros(N_FEATURES)
+        count, total, squares = 0, np.zeros_like(shift), np.zeros_like(shift)
         for feats in feature_arrays:
             centred = np.asarray(feats, np.float64) - shift
             count += centred.shape[0]
@@ -239,7 +240,7 @@ class FeatureStats:
         return cls((mean + shift).astype(np.float32), np.maximum(std, MIN_STD).astype(np.float32))
 
     def apply(self, feats: np.ndarray, inplace: bool = False) -> np.ndarray:
-        """Standardize (n, 39) features to zero mean and unit variance per feature."""
+        """Standardize (n, F) features to zero mean and unit variance per feature."""
         if inplace and feats.dtype == np.float32:
             feats -= self.mean
             feats /= self.std
@@ -248,11 +249,3 @@ class FeatureStats:
 
     def to_dict(self) -> dict[str, list[float]]:
         return {"mean": self.mean.tolist(), "std": self.std.tolist()}
-
-    @classmethod
-    def from_dict(cls, data: dict) -> FeatureStats:
-        mean = np.asarray(data["mean"], np.float32)
-        std = np.asarray(data["std"], np.float32)
-        if mean.shape != (N_FEATURES,) or std.shape != (N_FEATURES,):
-            raise ValueError(f"Feature statistics must hold {N_FEATURES} means and stds, got {mean.shape}, {std.shape}.")
-        return cls(mean, std)

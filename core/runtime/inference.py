@@ -8,9 +8,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from . import features
+from . import features, speech_encoder
 from .lip_seals import seal_lips, seal_weights, sealed
-from .models import CVAE, GOLD, FaceMesh2Rig
+from .models import CVAE, GOLD, CVAEConfig, FaceMesh2Rig
 from .tongue_mesh2rig import TongueMesh2Rig
 
 if TYPE_CHECKING:
@@ -49,16 +49,27 @@ class RigCurves:
     seal: np.ndarray    # (n_frames,) lip_seals.seal_weights: re-applied after a style's rig correction
 
 
-def speech_inputs(samples: np.ndarray, stats: features.FeatureStats) -> tuple[torch.Tensor, torch.Tensor]:
-    """Normalized, padded per-bin features and the bin indices of every frame's window.
-
-    Returns feats (n_bins, 39) and windows (n_frames + CONTEXT - 1, WINDOW_BINS); row r of
-    windows is the window of frame r - (CONTEXT - 1).
-    """
-    feats, offset = features.padded_bin_features(samples)
-    feats = stats.apply(features.normalize_utterance(feats, inplace=True), inplace=True)  # feats is ours
+def raw_speech_inputs(samples: np.ndarray, cfg: CVAEConfig, encoded: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Per-bin features of a clip, not yet standardized, and the bin indices of every frame's window,
+    for the cVAE's front end: MFCC + SSC bins (utterance-normalized) or speech-encoder frames
+    (`encoded`, when training has them cached). Row r of the windows is frame r - (CONTEXT - 1)'s."""
     n_frames = features.frame_count(len(samples))
-    windows = features.window_indices(n_frames, offset)
+    if cfg.front_end == "mfcc_ssc":
+        feats, offset = features.padded_bin_features(samples)
+        return features.normalize_utterance(feats, inplace=True), features.window_indices(n_frames, offset)
+    if encoded is None:
+        encoded = speech_encoder.encode(samples, cfg.front_end)
+    return encoded, features.window_indices(n_frames, speech_encoder.lead_frames(), speech_encoder.HOP,
+                                            cfg.window_bins)
+
+
+def speech_inputs(samples: np.ndarray, stats: features.FeatureStats, cfg: CVAEConfig
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Standardized per-bin features (n_bins, n_features) and the bin indices of every frame's window
+    (n_frames + CONTEXT - 1, window_bins), as tensors: what the cVAEs read."""
+    feats, windows = raw_speech_inputs(samples, cfg)
+    feats = stats.apply(feats, inplace=True)  # feats is ours
     return torch.from_numpy(np.ascontiguousarray(feats, np.float32)), torch.from_numpy(windows).long()
 
 
@@ -105,7 +116,7 @@ def generate(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None =
 def generate_unfolded(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None = None,
                       lip_seals: str = "phones", transcript: str | None = None) -> RigCurves:
     """The reference path: decoders -> full face/tongue meshes -> Mesh2Rigs (what `rig_curves` folds)."""
-    feats, windows = speech_inputs(samples, model.stats)
+    feats, windows = speech_inputs(samples, model.stats, model.face.cfg)
     face_z = torch.as_tensor(_face_z(model, z))
     face = model.face_m2r(decode_offsets(model.face, feats, windows, face_z)).clamp(0, 1)
     tongue_off = decode_offsets(model.tongue, feats, windows, torch.zeros(model.tongue.cfg.z_dim))
@@ -203,7 +214,7 @@ def rig_curves(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None
     """
     clock = _Clock(timings)
     chunk = frame_chunk or FRAME_CHUNK
-    feats, windows = speech_inputs(samples, model.stats)
+    feats, windows = speech_inputs(samples, model.stats, model.face.cfg)
     fold = folded_heads(model)
     face_cond = model.face.condition(torch.as_tensor(_face_z(model, z)).reshape(1, -1), torch.tensor([GOLD]))
     tongue_cond = model.tongue.condition(torch.zeros(1, model.tongue.cfg.z_dim), torch.tensor([GOLD]))

@@ -53,7 +53,7 @@ OPEN_MARGIN = 1        # frames next to a seal that a transcript's other phones 
 PARTING = [FACE_CHANNELS.index(c) for c in ("mouthLowerDownLeft", "mouthLowerDownRight", "mouthUpperUpLeft",
                                             "mouthUpperUpRight", "mouthFunnel")]  # they open the lips whatever the jaw
 
-LIP_SEALS = ("phones", "english_words")  # the Lip Seals choice: UI, CLI, curve files, ledger
+LIP_SEALS = ("phones", "english_words", "none")  # the Lip Seals choice: UI, CLI, curve files, ledger
 Segment = tuple[str, int, int]  # phone, first and last recognizer frame (inclusive)
 _LOCK = threading.Lock()        # the cached decoder, used by one caller at a time
 
@@ -149,6 +149,8 @@ def seal_weights(samples: np.ndarray, n_frames: int, lip_seals: str = "phones",
         raise ValueError(f"unknown lip seals {lip_seals!r}: use one of {', '.join(LIP_SEALS)}")
     if transcript:
         segments = _segments(align_transcript(samples, transcript))
+    elif lip_seals == "none":  # the model alone
+        return np.zeros(n_frames, np.float32)
     else:
         segments = recognize(samples) if lip_seals == "phones" else recognize_words(samples)
     inside = bilabial_frames(segments, n_frames)

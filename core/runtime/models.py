@@ -20,6 +20,9 @@ class CVAEConfig:
     """Layer sizes of one cVAE; stored in the bundle manifest so loading can rebuild it."""
 
     out_dim: int
+    # what the network hears: "mfcc_ssc" (the paper's 13 MFCC + 26 SSC every 8 ms, through the
+    # frequency stack) or a speech encoder of `speech_encoder.ENCODERS` (its frames every 20 ms, projected)
+    front_end: str = "mfcc_ssc"
     n_features: int = 39
     window_bins: int = 64
     context: int = 3
@@ -58,6 +61,29 @@ class FrequencyStack(nn.Module):
         lead = bins.shape[:-1]
         x = self.convs(bins.reshape(-1, 1, bins.shape[-1]))
         return torch.relu(self.out(x.flatten(1))).reshape(*lead, -1)
+
+
+class EncoderProjection(nn.Module):
+    """A speech encoder's frame -> `freq_channels`: the encoder already did the frequency analysis."""
+
+    def __init__(self, cfg: CVAEConfig):
+        super().__init__()
+        self.out = nn.Linear(cfg.n_features, cfg.freq_channels)
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        """(..., n_features) -> (..., freq_channels)"""
+        return torch.relu(self.out(frames))
+
+
+def front_end(cfg: CVAEConfig) -> nn.Module:
+    """The per-bin layers before the time stack, for the config's front end."""
+    return FrequencyStack(cfg) if cfg.front_end == "mfcc_ssc" else EncoderProjection(cfg)
+
+
+def encoder_config(out_dim: int, encoder: str, dim: int, **sizes) -> CVAEConfig:
+    """A cVAE hearing a speech encoder: 16 encoder frames (320 ms) a window, projected to 128 channels."""
+    return CVAEConfig(out_dim=out_dim, front_end=encoder, n_features=dim, window_bins=16,
+                      freq_channels=128, **sizes)
 
 
 class TimeStack(nn.Module):
@@ -122,7 +148,7 @@ class CVAE(nn.Module):
     def __init__(self, cfg: CVAEConfig):
         super().__init__()
         self.cfg = cfg
-        self.freq = FrequencyStack(cfg)  # shared by encoder and decoder
+        self.freq = front_end(cfg)  # shared by encoder and decoder
         self.enc_time = TimeStack(cfg, 0)
         self.dec_time = TimeStack(cfg, cfg.z_dim + cfg.n_quality)
         self.enc_lstm = nn.LSTM(cfg.time_channels, cfg.lstm_hidden, batch_first=True)

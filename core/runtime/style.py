@@ -58,7 +58,7 @@ def slice_clip(feats: torch.Tensor, windows: torch.Tensor, t0: int, target: torc
     return Clip(feats[lo:hi], (w - lo).long(), target)
 
 
-def clip_from_rig(samples: np.ndarray, stats, face_rig: np.ndarray, first_frame: int, face_scale: float) -> Clip:
+def clip_from_rig(samples: np.ndarray, model, face_rig: np.ndarray, first_frame: int) -> Clip:
     """A reference clip from 16 kHz audio and template face rig values at 30 fps.
 
     face_rig[i] is the pose at model frame first_frame + i (audio time (first_frame + i) / 30 s).
@@ -68,13 +68,13 @@ def clip_from_rig(samples: np.ndarray, stats, face_rig: np.ndarray, first_frame:
     """
     from ..head import rig
     from . import features
-    feats, windows = speech_inputs(samples, stats)
+    feats, windows = speech_inputs(samples, model.stats, model.face.cfg)
     context = features.CONTEXT
     n_total = windows.shape[0] - (context - 1)
     n = len(face_rig)
     if n == 0 or first_frame < 0 or first_frame + n > n_total:
         raise ValueError(f"frames {first_frame}..{first_frame + n - 1} are outside the audio's {n_total} frames")
-    target = torch.from_numpy((rig.face_offsets(face_rig) / face_scale).astype(np.float32))
+    target = torch.from_numpy((rig.face_offsets(face_rig) / model.face_scale).astype(np.float32))
     return slice_clip(feats, windows, first_frame, target, context)
 
 

@@ -33,13 +33,14 @@ from ..corpus import build as corpus_builder
 from ..corpus.coarticulation import STYLE_PRESETS
 from ..head import template_head
 from ..head.channels import FPS
+from ..runtime import speech_encoder
 from ..runtime.inference import Voice2FaceModel
-from ..runtime.models import CVAE, CVAEConfig, FaceMesh2Rig
+from ..runtime.models import CVAE, CVAEConfig, FaceMesh2Rig, encoder_config
 from ..runtime.style import Clip, optimize_latent, slice_clip
 from ..runtime.tongue_mesh2rig import TongueMesh2Rig
 from . import metrics
 from . import presets as style_presets
-from .dataset import Corpus, Utterance, load_corpus
+from .dataset import Corpus, Utterance, cache_encoded, load_corpus
 from .train import (
     CVAETrainConfig,
     LipGapLoss,
@@ -110,13 +111,19 @@ def gold_arrays(utts: list[Utterance], what: str) -> tuple[np.ndarray, np.ndarra
     return np.concatenate([u.tongue for u in gold]), np.concatenate([u.tongue_rig for u in gold])
 
 
-def train_networks(data: Corpus, work: Path, face_cfg: CVAETrainConfig, tongue_cfg: CVAETrainConfig,
-                   m2r_cfg: Mesh2RigTrainConfig) -> tuple[CVAE, CVAE, FaceMesh2Rig, dict]:
+def cvae_config(front_end: str, out_dim: int, z_dim: int = 16) -> CVAEConfig:
+    """Layer sizes of a cVAE hearing `front_end` ("mfcc_ssc", or a speech encoder's name)."""
+    if front_end == "mfcc_ssc":
+        return CVAEConfig(out_dim=out_dim, z_dim=z_dim)
+    return encoder_config(out_dim, front_end, speech_encoder.ENCODERS[front_end].dim, z_dim=z_dim)
+
+
+def train_networks(data: Corpus, work: Path, front_end: str, face_cfg: CVAETrainConfig,
+                   tongue_cfg: CVAETrainConfig, m2r_cfg: Mesh2RigTrainConfig) -> tuple[CVAE, CVAE, FaceMesh2Rig, dict]:
     """The data-parallel stages (every rank): both cVAEs and the face Mesh2Rig, with their last losses."""
     work.mkdir(parents=True, exist_ok=True)
     d_face, d_tongue = data.train[0].face.shape[1], next(u for u in data.train if u.tongue is not None).tongue.shape[1]
-    face = CVAE(CVAEConfig(out_dim=d_face))
-    tongue = CVAE(CVAEConfig(out_dim=d_tongue, z_dim=4))
+    face, tongue = CVAE(cvae_config(front_end, d_face)), CVAE(cvae_config(front_end, d_tongue, z_dim=4))
     summary: dict = {}
     hist = train_cvae(face, data.train, "face", face_cfg, work / "face_cvae.pt", face_normal_loss(data.face_scale),
                       log, "face cVAE", face_lip_loss())
@@ -145,11 +152,40 @@ def assemble(data: Corpus, face: CVAE, tongue: CVAE, m2r: FaceMesh2Rig, summary:
     return model
 
 
+def revision() -> str:
+    """The checkout's git commit, "+changes" when its tracked files differ from it: the bundle says what made it."""
+    import subprocess
+    root = Path(__file__).resolve().parents[2]
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, check=True)
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown (not a git checkout)"
+    return head.stdout.strip() + ("+changes" if dirty.stdout.strip() else "")
+
+
+def encoder_record(front_end: str) -> dict:
+    """The speech encoder a bundle was trained on: name, the packages holding its weights and their versions."""
+    if front_end == "mfcc_ssc":
+        return {"name": front_end}
+    from importlib.metadata import PackageNotFoundError, version
+    spec = speech_encoder.ENCODERS[front_end]
+    packages = {}
+    for pkg in dict.fromkeys(p for p, _ in spec.parts):
+        dist = pkg.replace("_", "-")
+        try:
+            packages[dist] = version(dist)
+        except PackageNotFoundError:
+            packages[dist] = "unknown"
+    return {"name": front_end, "packages": packages, "license": spec.license}
+
+
 def main(argv: list[str] | None = None) -> None:
     from ...weights_io.bundle import save_bundle
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path("data/train"), help="corpus and checkpoints go here")
-    ap.add_argument("--minutes", type=float, default=95.0, help="minutes of TTS speech in the corpus")
+    ap.add_argument("--minutes", type=float, default=125.0, help="minutes of TTS speech in the corpus")
     ap.add_argument("--real", type=corpus_builder.parse_real, default=DEFAULT_REAL,
                     help="real speech (silver) as SOURCE:MINUTES,... (queen: English, fillets: Dutch)")
     ap.add_argument("--out", type=Path, default=None, help="bundle folder to write (default WORK/bundle)")
@@ -164,6 +200,9 @@ def main(argv: list[str] | None = None) -> None:
                     help="share of gold frames in the face cVAE's batches (negative: as the corpus has them)")
     ap.add_argument("--preset-steps", type=int, default=style_presets.PresetSettings.steps,
                     help="latent optimization steps of each bundled style preset")
+    ap.add_argument("--front-end", default=speech_encoder.DEFAULT_ENCODER,
+                    choices=("mfcc_ssc", *speech_encoder.ENCODERS),
+                    help="what the cVAEs hear: a speech encoder's frames, or the paper's MFCC + SSC")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     if int(os.environ.get("WORLD_SIZE", "1")) > 1:  # started by torchrun
@@ -174,19 +213,23 @@ def main(argv: list[str] | None = None) -> None:
     log(f"corpus: {args.minutes:g} min of TTS and real speech {args.real} into {corpus_dir}")
     if rank == 0:
         corpus_builder.build(corpus_dir, args.minutes, seed=args.seed, real=args.real)
+        if args.front_end != "mfcc_ssc":
+            cache_encoded(corpus_dir, args.front_end, log=log)
     if world > 1:
         dist.barrier()
     index = json.loads((corpus_dir / "index.json").read_text())
-    data = load_corpus(corpus_dir)
+    data = load_corpus(corpus_dir, cvae_config(args.front_end, 1))
     log(f"loaded {len(data.train)} training and {len(data.val)} held-out utterances")
     face_cfg = CVAETrainConfig(steps=args.face_steps, seed=args.seed, lip_weight=args.lip_weight,
                                kl_weight=args.kl_weight, gold_share=batch_gold_share(args.gold_share, data.train))
     tongue_cfg = CVAETrainConfig(steps=args.tongue_steps, seed=args.seed)
     m2r_cfg = Mesh2RigTrainConfig(steps=args.m2r_steps, sigma=args.sigma, seed=args.seed)
-    face, tongue, m2r, summary = train_networks(data, args.work / "checkpoints", face_cfg, tongue_cfg, m2r_cfg)
+    face, tongue, m2r, summary = train_networks(data, args.work / "checkpoints", args.front_end, face_cfg,
+                                                tongue_cfg, m2r_cfg)
     if rank == 0:
         model = assemble(data, face, tongue, m2r, summary)
-        summary.update(corpus_minutes=index["total_minutes"], corpus_summary=index["summary"],
+        summary.update(revision=revision(), front_end=args.front_end, encoder=encoder_record(args.front_end),
+                       corpus_minutes=index["total_minutes"], corpus_summary=index["summary"],
                        face=asdict(face_cfg), tongue=asdict(tongue_cfg), m2r=asdict(m2r_cfg),
                        n_train_utterances=len(data.train), n_val_utterances=len(data.val))
         preset_cfg = style_presets.PresetSettings(steps=args.preset_steps, seed=args.seed)

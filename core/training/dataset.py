@@ -2,14 +2,18 @@
 from __future__ import annotations
 
 import json
+import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ..head import rig
-from ..runtime import audio, features
-from ..runtime.models import GOLD
+from ..runtime import audio, features, speech_encoder
+from ..runtime.files import write_atomic
+from ..runtime.inference import raw_speech_inputs
+from ..runtime.models import GOLD, CVAEConfig
 from ..runtime.phones import BILABIALS
 
 QUALITY = {"gold": 0, "silver": 1}
@@ -21,8 +25,8 @@ class Utterance:
     uid: str
     speaker: str
     quality: int                  # GOLD or silver
-    feats: np.ndarray             # (n_bins, 39) padded bin features, utterance-normalized
-    windows: np.ndarray           # (n_frames + 2, 64) bin indices of each frame's window
+    feats: np.ndarray             # (n_bins, n_features) padded front-end features (raw_speech_inputs)
+    windows: np.ndarray           # (n_frames + 2, window_bins) bin indices of each frame's window
     face_rig: np.ndarray          # (n_frames, P) rig curves (for silver: degraded, mesh use only)
     tongue_rig: np.ndarray | None  # (n_frames, Pt), None where the utterance has no tongue
     bilabial_times: np.ndarray     # centres (s) of the utterance's /p b m/ segments
@@ -44,10 +48,46 @@ class Corpus:
     tongue_scale: float
 
 
-def load_utterance(npz_path: Path) -> Utterance:
+def encoded_path(npz_path: Path, encoder: str) -> Path:
+    """Where the corpus caches an utterance's speech-encoder frames (float16)."""
+    return npz_path.parent.parent / "encoded" / encoder / f"{npz_path.stem}.npy"
+
+
+def _encode_one(args: tuple[str, str]) -> None:
+    npz_path, encoder = Path(args[0]), args[1]
+    out = encoded_path(npz_path, encoder)
+    frames = speech_encoder.encode(audio.load_audio(npz_path.with_suffix(".wav")), encoder).astype(np.float16)
+    write_atomic(out, lambda f: np.save(f, frames))
+
+
+def cache_encoded(folder: Path, encoder: str, jobs: int = 2, log=print) -> None:
+    """Run the speech encoder over every utterance of the corpus once, `jobs` processes of one thread each.
+    Resumable: utterances already cached are skipped (files are written whole or not at all)."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    index = json.loads((folder / "index.json").read_text())
+    todo = [str(folder / "utt" / f"{e['id']}.npz") for e in index["utterances"]
+            if not encoded_path(folder / "utt" / f"{e['id']}.npz", encoder).exists()]
+    log(f"{encoder}: {len(index['utterances']) - len(todo)} utterances cached, encoding {len(todo)}")
+    if not todo:
+        return
+    encoded_path(Path(todo[0]), encoder).parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    with ProcessPoolExecutor(jobs, initializer=os.environ.__setitem__, initargs=("OMP_NUM_THREADS", "1")) as pool:
+        for i, _ in enumerate(pool.map(_encode_one, [(p, encoder) for p in todo], chunksize=8), 1):
+            if i % 500 == 0 or i == len(todo):
+                log(f"{encoder}: {i}/{len(todo)} encoded, {time.time() - t0:.0f} s")
+
+
+def load_utterance(npz_path: Path, cfg: CVAEConfig) -> Utterance:
+    """One corpus utterance with the speech inputs of the cVAEs' front end (encoder frames from the cache)."""
     data = np.load(npz_path, allow_pickle=False)
     samples = audio.load_audio(npz_path.with_suffix(".wav"))
-    feats, offset = features.padded_bin_features(samples)
+    encoded = None
+    if cfg.front_end != "mfcc_ssc":
+        cached = encoded_path(npz_path, cfg.front_end)
+        encoded = np.load(cached).astype(np.float32) if cached.exists() else None
+    feats, windows = raw_speech_inputs(samples, cfg, encoded)
     n = features.frame_count(len(samples))
     face_rig = data["face"].astype(np.float32)
     if len(face_rig) != n:
@@ -55,22 +95,21 @@ def load_utterance(npz_path: Path) -> Utterance:
     has_tongue = bool(data["has_tongue"]) if "has_tongue" in data else True
     return Utterance(
         uid=npz_path.stem, speaker=str(data["speaker"]), quality=QUALITY[str(data["quality"])],
-        feats=features.normalize_utterance(feats).astype(np.float32),
-        windows=features.window_indices(n, offset),
+        feats=feats.astype(np.float32), windows=windows,
         face_rig=face_rig, tongue_rig=data["tongue"].astype(np.float32) if has_tongue else None,
         bilabial_times=np.array([(s + e) / 2 for s, e, p in zip(data["phones_start"], data["phones_end"],
                                                                  data["phones"]) if p in BILABIALS]),
     )
 
 
-def load_corpus(folder: str | Path, limit: int | None = None) -> Corpus:
-    """Load every utterance of a corpus folder, split by the index's held-out speakers."""
+def load_corpus(folder: str | Path, cfg: CVAEConfig, limit: int | None = None) -> Corpus:
+    """Load every utterance of a corpus folder for the front end of `cfg`, split by the index's held-out speakers."""
     folder = Path(folder)
     index = json.loads((folder / "index.json").read_text())
     val_speakers = set(index["split"]["val"])
     neutral = set(index["split"].get("val_neutral", []))
     paths = [folder / "utt" / f"{e['id']}.npz" for e in index["utterances"]][:limit]
-    utts = [load_utterance(p) for p in paths]
+    utts = [load_utterance(p, cfg) for p in paths]
     train = [u for u in utts if u.speaker not in val_speakers]
     val = [u for u in utts if u.speaker in val_speakers]
     if not train:

@@ -66,7 +66,7 @@ def reference_lines(corpus: Path, index: dict, speakers: set[str], model: Voice2
     for e in index["utterances"]:
         if e["speaker"] in speakers and e["quality"] == "gold" and per_speaker.get(e["speaker"], 0) < limit:
             per_speaker[e["speaker"]] = per_speaker.get(e["speaker"], 0) + 1
-            u = load_utterance(corpus / "utt" / f"{e['id']}.npz")
+            u = load_utterance(corpus / "utt" / f"{e['id']}.npz", model.face.cfg)
             u.feats = model.stats.apply(u.feats).astype(np.float32)
             data = np.load(corpus / "utt" / f"{e['id']}.npz", allow_pickle=False)
             segs = [(float(a), float(b), str(p))
