@@ -205,6 +205,7 @@ def main(argv: list[str] | None = None) -> None:
                     help="what the cVAEs hear: a speech encoder's frames, or the paper's MFCC + SSC")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
+    made_by = revision()  # at the start: the code that trains, whatever is edited while it runs
     if int(os.environ.get("WORLD_SIZE", "1")) > 1:  # started by torchrun
         # the other ranks wait in a barrier while rank 0 builds the corpus: longer than gloo's 30 min
         dist.init_process_group("gloo", timeout=timedelta(hours=12))
@@ -228,7 +229,7 @@ def main(argv: list[str] | None = None) -> None:
                                                 tongue_cfg, m2r_cfg)
     if rank == 0:
         model = assemble(data, face, tongue, m2r, summary)
-        summary.update(revision=revision(), front_end=args.front_end, encoder=encoder_record(args.front_end),
+        summary.update(revision=made_by, front_end=args.front_end, encoder=encoder_record(args.front_end),
                        corpus_minutes=index["total_minutes"], corpus_summary=index["summary"],
                        face=asdict(face_cfg), tongue=asdict(tongue_cfg), m2r=asdict(m2r_cfg),
                        n_train_utterances=len(data.train), n_val_utterances=len(data.val))
