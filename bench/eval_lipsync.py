@@ -36,7 +36,7 @@ from voice2face.bench import eval_sets
 from voice2face.core.head import channels
 from voice2face.core.runtime.inference import Voice2FaceModel
 from voice2face.core.runtime.lines import line_curves
-from voice2face.core.runtime.lip_seals import LIP_SEALS
+from voice2face.core.runtime.lip_seals import DEFAULT_LIP_SEALS, LIP_SEALS
 from voice2face.core.runtime.style import StyleChoice
 from voice2face.core.runtime.transcript import TranscriptError
 from voice2face.core.training import metrics
@@ -128,7 +128,7 @@ def untrained_model(seed: int = 0) -> Voice2FaceModel:
 
 
 def evaluate_set(model: Voice2FaceModel, style: StyleChoice, items: list[eval_sets.EvalItem],
-                 lip_seals: str = "phones", transcripts: bool = False) -> tuple[dict[str, Tally], float, list[str]]:
+                 lip_seals: str = DEFAULT_LIP_SEALS, transcripts: bool = False) -> tuple[dict[str, Tally], float, list[str]]:
     """Tallies for rows "model", "ground truth", "all-zero rig"; seconds spent in generate; and the clips
     whose transcript could not be used (`transcripts`: they are sealed by `lip_seals` instead)."""
     rows = {"model": Tally(), "ground truth": Tally(), "all-zero rig": Tally()}
@@ -190,7 +190,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--full", action="store_true", help="the whole TTS set (every voice x every sentence)")
     ap.add_argument("--untrained", action="store_true", help="random weights of the bundle architecture "
                                                              "(tests the bench and its speed, not a model)")
-    ap.add_argument("--lip-seals", default="phones", choices=LIP_SEALS, help="whose /p b m/ seal the lips")
+    ap.add_argument("--lip-seals", default=DEFAULT_LIP_SEALS, choices=LIP_SEALS, help="whose /p b m/ seal the lips")
     ap.add_argument("--transcripts", action="store_true", help="seal on each clip's text, force-aligned (the "
                     "sets' own transcripts; a clip whose text cannot be used is sealed by --lip-seals)")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")

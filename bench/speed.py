@@ -89,7 +89,7 @@ def make_audio(n_short: int = 200, seed: int = 0) -> tuple[Path, list[Path]]:
 
 # --- the two implementations ------------------------------------------------------------------------
 
-def per_frame_curves(model, samples: np.ndarray, z: np.ndarray, timings: dict, lip_seals: str = "phones"):
+def per_frame_curves(model, samples: np.ndarray, z: np.ndarray, timings: dict, lip_seals: str):
     """The straightforward implementation: one frame at a time, each window from the features."""
     import torch
     from voice2face.core.runtime.inference import RigCurves, speech_inputs
@@ -170,7 +170,7 @@ class Keyer:
 
 # --- measuring -----------------------------------------------------------------------------------------
 
-def run_set(model, z, paths, keyer, baseline_paths, fp: str, lip_seals: str = "phones") -> dict:
+def run_set(model, z, paths, keyer, baseline_paths, fp: str, lip_seals: str) -> dict:
     from voice2face.core.head import channels
     from voice2face.core.runtime import audio, batch
     from voice2face.core.runtime.inference import rig_curves
@@ -329,13 +329,13 @@ def print_table(results: dict) -> None:
 
 
 def main(argv=None) -> int:
-    from voice2face.core.runtime.lip_seals import LIP_SEALS
+    from voice2face.core.runtime.lip_seals import DEFAULT_LIP_SEALS, LIP_SEALS
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (CPU time counts all of them)")
     ap.add_argument("--baseline-lines", type=int, default=20, help="short lines the slow baseline runs on")
     ap.add_argument("--short-lines", type=int, default=200)
     ap.add_argument("--skip-hour", action="store_true")
-    ap.add_argument("--lip-seals", default="phones", choices=LIP_SEALS, help="whose p, b, m seal the lips")
+    ap.add_argument("--lip-seals", default=DEFAULT_LIP_SEALS, choices=LIP_SEALS, help="whose p, b, m seal the lips")
     args = ap.parse_args(argv)
     os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="v2f-bench-blender-"))
     import torch
@@ -350,7 +350,7 @@ def main(argv=None) -> int:
     z = model.presets.get("neutral", np.zeros(model.face.cfg.z_dim, np.float32))
     keyer = Keyer()
     # warm-up (first calls allocate and pick kernels), not counted
-    run_set(model, z, shorts[:2], keyer, set(), fp)
+    run_set(model, z, shorts[:2], keyer, set(), fp, args.lip_seals)
     keyer = Keyer()
     log("bench: 60 s line ...")
     results = {"60 s line": run_set(model, z, [long_path], keyer, {long_path}, fp, args.lip_seals)}

@@ -139,7 +139,9 @@ class VOICE2FACE_PG_settings(bpy.types.PropertyGroup):
                              description="Scale of the generated motion around the rest pose (1 = as generated)")
     lip_seals: EnumProperty(
         name="Lip Seals", default="PHONES",
-        items=[("PHONES", "Any Language", "Seal the lips where a phone recognizer hears p, b or m: fast, any language"),
+        items=[("NONE", "Model Alone", "The model's own lips: it hears p, b and m in any language, fastest"),
+               ("PHONES", "Phone Recognizer", "Also seal the lips where pocketsphinx's US-English phone recognizer "
+                                              "hears p, b or m"),
                ("ENGLISH_WORDS", "English", "Seal the lips on the p, b and m of the English words Whisper hears, "
                                             "and keep them apart on the words' other sounds: better closures on "
                                             "English, several times the CPU time, wrong on other languages")],

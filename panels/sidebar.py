@@ -32,6 +32,8 @@ class VOICE2FACE_PT_main(_Sidebar, bpy.types.Panel):
         if missing:
             layout.label(text=missing_advice(missing), icon="ERROR")
             return
+        from ..weights_io.warm_up import warm_up
+        warm_up(settings.bundle_dir)  # the panel is open: load the model before the click
         col = layout.column(align=True)
         col.prop(settings, "bundle_dir")
         col.prop(settings, "style_preset")

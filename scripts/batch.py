@@ -45,6 +45,7 @@ import_checkout()
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
+    from voice2face.core.runtime.lip_seals import DEFAULT_LIP_SEALS, LIP_SEALS
     ap = argparse.ArgumentParser(prog="scripts/batch.py", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("input", help="folder of audio files (+ .txt transcripts), or CSV manifest "
@@ -55,7 +56,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--target", default="", help="head mesh object for lines without a target "
                     "(default: the scene's head; the template head is added if there is none)")
     ap.add_argument("--preset", default="neutral", help="style preset for lines without one (default neutral)")
-    ap.add_argument("--lip-seals", default="phones", choices=("phones", "english_words"),
+    ap.add_argument("--lip-seals", default=DEFAULT_LIP_SEALS, choices=LIP_SEALS,
                     help="whose p, b, m seal the lips: a phone recognizer, any language (default), or the words of "
                          "Whisper tiny.en hears, aligned (better closures on English, several times the CPU time)")
     ap.add_argument("--model", default="", help="model bundle folder (default: the bundled model)")

@@ -136,11 +136,22 @@ def imported_modules(files: list[str]) -> set[str]:
     return names - set(sys.stdlib_module_names) - BLENDER_MODULES - {"__future__"}
 
 
+def weight_packages() -> set[str]:
+    """The packages holding the speech encoders' weights: loaded by name (importlib), so no import names them."""
+    tree = ast.parse((ROOT / "core" / "runtime" / "speech_encoder.py").read_text())
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call) and getattr(node.func, "id", "") == "EncoderSpec":
+            parts = ast.literal_eval(node.args[1])
+            names.update(pkg for pkg, _ in parts)
+    return names
+
+
 def root_distributions(files: list[str]) -> dict[str, str]:
     """{distribution: installed version} for every third-party module the shipped code imports."""
     providers = metadata.packages_distributions()
     roots: dict[str, str] = {}
-    for mod in sorted(imported_modules(files)):
+    for mod in sorted(imported_modules(files) | weight_packages()):
         dists = providers.get(mod)
         if not dists:
             raise SystemExit(f"the add-on imports '{mod}' but no installed distribution provides it: install it in "

@@ -42,14 +42,15 @@ def tiny_model():
     return make_tiny_model()
 
 
-def make_tiny_model():
-    """`tiny_model` as a plain function, for module-scoped fixtures (one model, one bundle per module)."""
+def make_tiny_model(front_end: str = "mfcc_ssc"):
+    """`tiny_model` as a plain function, for module-scoped fixtures (one model, one bundle per module);
+    `front_end` a speech encoder's name for a model hearing its frames."""
     import numpy as np
     import torch
     from voice2face.core.head import channels, rig, template_head
-    from voice2face.core.runtime import features
+    from voice2face.core.runtime import features, speech_encoder
     from voice2face.core.runtime.inference import Voice2FaceModel
-    from voice2face.core.runtime.models import CVAE, CVAEConfig, FaceMesh2Rig
+    from voice2face.core.runtime.models import CVAE, CVAEConfig, FaceMesh2Rig, encoder_config
     from voice2face.core.runtime.tongue_mesh2rig import TongueMesh2Rig
 
     torch.manual_seed(0)
@@ -58,8 +59,16 @@ def make_tiny_model():
     d_face = rig.face_offsets(np.zeros((1, len(channels.FACE_CHANNELS)))).shape[1]
     tongue_rig = rng.uniform(0, 1, size=(200, len(channels.TONGUE_CHANNELS)))
     tongue_off = (rig.tongue_local_vertices(tongue_rig) - rig.tongue_local_vertices(tongue_rig[:1] * 0)).reshape(200, -1)
-    stats = features.FeatureStats(np.zeros(features.N_FEATURES, np.float32), np.ones(features.N_FEATURES, np.float32))
+    if front_end == "mfcc_ssc":
+        face_cfg = CVAEConfig(out_dim=d_face, z_dim=4, **small)
+        tongue_cfg = CVAEConfig(out_dim=tongue_off.shape[1], z_dim=2, **small)
+    else:
+        dim = speech_encoder.ENCODERS[front_end].dim
+        face_cfg = encoder_config(d_face, front_end, dim, z_dim=4, **small)
+        tongue_cfg = encoder_config(tongue_off.shape[1], front_end, dim, z_dim=2, **small)
+    n = face_cfg.n_features
+    stats = features.FeatureStats(np.zeros(n, np.float32), np.ones(n, np.float32))
     return Voice2FaceModel(
-        CVAE(CVAEConfig(out_dim=d_face, z_dim=4, **small)), CVAE(CVAEConfig(out_dim=tongue_off.shape[1], z_dim=2, **small)),
+        CVAE(face_cfg), CVAE(tongue_cfg),
         FaceMesh2Rig(d_face, len(channels.FACE_CHANNELS), hidden=16), TongueMesh2Rig.fit(tongue_off, tongue_rig),
         stats, 0.01, 0.01, template_head.fingerprint(), {"neutral": np.full(4, 0.5, np.float32)}).eval()

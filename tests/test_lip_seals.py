@@ -158,6 +158,18 @@ def test_an_unknown_recognizer_is_refused():
 
 
 @needs_goforward
+def test_the_model_alone_is_left_as_the_network_made_it(tiny_model):
+    from voice2face.core.runtime.inference import generate
+
+    samples = eval_sets.read_clip(eval_sets.PS_DATA / "goforward.raw")
+    alone = generate(tiny_model, samples, lip_seals="none")
+    assert not alone.seal.any()
+    sealed = generate(tiny_model, samples, lip_seals="english_words")
+    assert sealed.seal.any()
+    np.testing.assert_array_equal(lip_seal.seal_lips(alone.face, sealed.seal), sealed.face)
+
+
+@needs_goforward
 def test_generation_seals_with_the_chosen_recognizer(tiny_model):
     from voice2face.core.runtime.inference import generate
 

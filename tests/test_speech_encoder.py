@@ -53,3 +53,35 @@ def test_long_audio_goes_in_several_windows_with_the_same_grid():
     frames = speech_encoder.encode(x)
     assert frames.shape[0] == 2 * speech_encoder.lead_frames() + len(x) // speech_encoder.HOP
     assert np.isfinite(frames).all() and np.abs(frames[-100:]).sum() > 0
+
+
+def test_a_model_hearing_the_encoder_generates_and_keeps_its_encoder_in_the_bundle(tmp_path):
+    from conftest import make_tiny_model
+    from voice2face.core.runtime.inference import generate, generate_unfolded
+    from voice2face.weights_io.bundle import load_bundle, save_bundle
+
+    model = make_tiny_model("whisper-base")
+    x = _speechlike(2.0)
+    fast, slow = generate(model, x, lip_seals="none"), generate_unfolded(model, x, lip_seals="none")
+    assert fast.face.shape == (features.frame_count(len(x)), slow.face.shape[1])
+    np.testing.assert_allclose(fast.face, slow.face, atol=1e-4)
+    np.testing.assert_allclose(fast.tongue, slow.tongue, atol=1e-4)
+    back = load_bundle(save_bundle(model, tmp_path / "bundle"))
+    assert back.face.cfg == model.face.cfg and back.face.cfg.front_end == "whisper-base"
+    np.testing.assert_array_equal(generate(back, x, lip_seals="none").face, fast.face)
+
+
+def test_warm_up_loads_the_bundle_once_in_the_background(tmp_path):
+    import threading
+
+    from conftest import make_tiny_model
+    from voice2face.weights_io import bundle, warm_up
+
+    folder = bundle.save_bundle(make_tiny_model("whisper-base"), tmp_path / "warm")
+    warm_up.warm_up(str(folder))
+    warm_up.warm_up(str(folder))  # a second draw of the panel starts nothing
+    threads = [t for t in threading.enumerate() if t.name == "voice2face-warm-up"]
+    assert len(threads) == 1
+    threads[0].join(60)
+    loaded = [m for k, m in bundle._cache.items() if k[0] == str(folder.resolve())]
+    assert len(loaded) == 1 and bundle.cached_bundle(folder) is loaded[0]

@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -226,6 +227,7 @@ def _load_module(module: torch.nn.Module, name: str, tensors: dict[str, torch.Te
 
 
 _cache: dict[tuple, Voice2FaceModel] = {}
+_cache_lock = threading.Lock()  # the warm-up thread and a click may ask at once: one loads, the other waits
 
 
 def cached_bundle(folder: str | Path = BUNDLED) -> Voice2FaceModel:
@@ -233,7 +235,8 @@ def cached_bundle(folder: str | Path = BUNDLED) -> Voice2FaceModel:
     folder = Path(folder).resolve()
     stamp = tuple((folder / f).stat().st_mtime_ns if (folder / f).exists() else 0 for f in (MANIFEST, TENSORS))
     key = (str(folder), stamp)
-    if key not in _cache:
-        _cache.clear()
-        _cache[key] = load_bundle(folder)
-    return _cache[key]
+    with _cache_lock:
+        if key not in _cache:
+            _cache.clear()
+            _cache[key] = load_bundle(folder)
+        return _cache[key]

@@ -54,6 +54,7 @@ from .files import (
     try_lock,
     write_atomic,
 )
+from .lip_seals import DEFAULT_LIP_SEALS
 from .progress import bar, format_seconds
 
 FORMAT = "voice2face-curves"
@@ -269,7 +270,7 @@ def curve_filename(line_id: str) -> str:
 
 
 def curve_document(line: str, fps: float, channels: Sequence[str], values: np.ndarray, audio_path: str,
-                   seconds: float, model: str, preset: str, lip_seals: str = "phones", transcript: str = "") -> dict:
+                   seconds: float, model: str, preset: str, lip_seals: str = DEFAULT_LIP_SEALS, transcript: str = "") -> dict:
     values = np.asarray(values, np.float64)
     if values.shape[1:] != (len(channels),):
         raise ValueError(f"values {values.shape} do not match {len(channels)} channels")
@@ -385,7 +386,7 @@ class Ledger:
                     if prev is None or _number(e.get("time")) >= _number(prev.get("time")):
                         self.entries[e["line"]] = e
 
-    def is_done(self, line: Line, model: str, preset: str, preset_z: str, lip_seals: str = "phones") -> bool:
+    def is_done(self, line: Line, model: str, preset: str, preset_z: str, lip_seals: str = DEFAULT_LIP_SEALS) -> bool:
         """True if the line's curve file is there, intact (its sha1 is the ledger's), and was made from
         the same audio, model, preset, lip seals and transcript. Anything else is redone."""
         e = self.entries.get(line.id)
@@ -639,7 +640,7 @@ def curve_path(out: Path, line_id: str) -> Path:
 
 
 def generate_line(line: Line, model, style, preset: str, model_fp: str, out: Path, ledger: Ledger,
-                  max_seconds: float = MAX_LINE_SECONDS, lip_seals: str = "phones",
+                  max_seconds: float = MAX_LINE_SECONDS, lip_seals: str = DEFAULT_LIP_SEALS,
                   on_start: Callable[[str, float], None] | None = None) -> tuple[float, Problem | None]:
     """Audio -> curve file + ledger entry. Returns (audio seconds, None) or (0, the problem).
 

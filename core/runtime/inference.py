@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from . import features, speech_encoder
-from .lip_seals import seal_lips, seal_weights, sealed
+from .lip_seals import DEFAULT_LIP_SEALS, seal_lips, seal_weights, sealed
 from .models import CVAE, GOLD, CVAEConfig, FaceMesh2Rig
 from .tongue_mesh2rig import TongueMesh2Rig
 
@@ -100,7 +100,7 @@ def decode_offsets(cvae: CVAE, feats: torch.Tensor, windows: torch.Tensor, z: to
 
 @torch.no_grad()
 def generate(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None = None,
-             lip_seals: str = "phones", transcript: str | None = None) -> RigCurves:
+             lip_seals: str = DEFAULT_LIP_SEALS, transcript: str | None = None) -> RigCurves:
     """16 kHz mono speech -> face and tongue rig curves at 30 fps.
 
     z is the face style latent (a preset's vector); None means the bundled "neutral" preset.
@@ -114,7 +114,7 @@ def generate(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None =
 
 @torch.no_grad()
 def generate_unfolded(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None = None,
-                      lip_seals: str = "phones", transcript: str | None = None) -> RigCurves:
+                      lip_seals: str = DEFAULT_LIP_SEALS, transcript: str | None = None) -> RigCurves:
     """The reference path: decoders -> full face/tongue meshes -> Mesh2Rigs (what `rig_curves` folds)."""
     feats, windows = speech_inputs(samples, model.stats, model.face.cfg)
     face_z = torch.as_tensor(_face_z(model, z))
@@ -198,7 +198,7 @@ class _Clock:
 
 @torch.no_grad()
 def rig_curves(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None = None,
-               timings: dict | None = None, frame_chunk: int | None = None, lip_seals: str = "phones",
+               timings: dict | None = None, frame_chunk: int | None = None, lip_seals: str = DEFAULT_LIP_SEALS,
                transcript: str | None = None) -> RigCurves:
     """The fast inference path: speech -> rig curves without ever forming a mesh.
 

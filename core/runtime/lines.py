@@ -11,12 +11,13 @@ import numpy as np
 
 from ..head.channels import FACE_CHANNELS, TONGUE_CHANNELS
 from .inference import Voice2FaceModel, rig_curves
+from .lip_seals import DEFAULT_LIP_SEALS
 from .style import StyleChoice, apply_intensity
 
 LINE_CHANNELS: tuple[str, ...] = FACE_CHANNELS + TONGUE_CHANNELS
 
 
-def line_curves(model: Voice2FaceModel, samples: np.ndarray, style: StyleChoice, lip_seals: str = "phones",
+def line_curves(model: Voice2FaceModel, samples: np.ndarray, style: StyleChoice, lip_seals: str = DEFAULT_LIP_SEALS,
                 transcript: str | None = None, timings: dict | None = None) -> np.ndarray:
     """16 kHz mono speech -> (n_frames, len(LINE_CHANNELS)) rig values at FPS, frame t at t / FPS s.
 

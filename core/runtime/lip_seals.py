@@ -53,7 +53,8 @@ OPEN_MARGIN = 1        # frames next to a seal that a transcript's other phones 
 PARTING = [FACE_CHANNELS.index(c) for c in ("mouthLowerDownLeft", "mouthLowerDownRight", "mouthUpperUpLeft",
                                             "mouthUpperUpRight", "mouthFunnel")]  # they open the lips whatever the jaw
 
-LIP_SEALS = ("phones", "english_words", "none")  # the Lip Seals choice: UI, CLI, curve files, ledger
+LIP_SEALS = ("none", "phones", "english_words")  # the Lip Seals choice: UI, CLI, curve files, ledger
+DEFAULT_LIP_SEALS = "phones"
 Segment = tuple[str, int, int]  # phone, first and last recognizer frame (inclusive)
 _LOCK = threading.Lock()        # the cached decoder, used by one caller at a time
 
@@ -132,7 +133,7 @@ def _frames_inside(segments: list[Segment], n_frames: int, keep) -> np.ndarray:
     return out
 
 
-def sealed(face: np.ndarray, samples: np.ndarray, lip_seals: str = "phones",
+def sealed(face: np.ndarray, samples: np.ndarray, lip_seals: str = DEFAULT_LIP_SEALS,
            transcript: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The generated face rig values of `samples` with their seals, and the seal weights (kept so a
     style's rig correction can be followed by the same seals)."""
@@ -140,7 +141,7 @@ def sealed(face: np.ndarray, samples: np.ndarray, lip_seals: str = "phones",
     return seal_lips(face, weights), weights
 
 
-def seal_weights(samples: np.ndarray, n_frames: int, lip_seals: str = "phones",
+def seal_weights(samples: np.ndarray, n_frames: int, lip_seals: str = DEFAULT_LIP_SEALS,
                  transcript: str | None = None) -> np.ndarray:
     """(n_frames,) how far to seal each frame: 1 inside a /p b m/, EDGE_SEAL next to one, else 0; with a
     transcript or heard English words, -1 on the frames aligned to other speech phones, more than

@@ -82,8 +82,8 @@ def front_end(cfg: CVAEConfig) -> nn.Module:
 
 def encoder_config(out_dim: int, encoder: str, dim: int, **sizes) -> CVAEConfig:
     """A cVAE hearing a speech encoder: 16 encoder frames (320 ms) a window, projected to 128 channels."""
-    return CVAEConfig(out_dim=out_dim, front_end=encoder, n_features=dim, window_bins=16,
-                      freq_channels=128, **sizes)
+    return CVAEConfig(**{"window_bins": 16, "freq_channels": 128, **sizes, "out_dim": out_dim, "front_end": encoder,
+                         "n_features": dim})
 
 
 class TimeStack(nn.Module):

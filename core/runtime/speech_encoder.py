@@ -21,6 +21,7 @@ from __future__ import annotations
 import importlib
 import math
 import os
+import threading
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -69,9 +70,17 @@ def _package_dir(package: str) -> Path:
                            f"installed. Reinstall the Voice2Face extension (its zip carries them).") from exc
 
 
-@lru_cache(maxsize=2)
+_load_lock = threading.Lock()  # the warm-up thread and a click may ask at once
+
+
 def load_encoder(name: str = DEFAULT_ENCODER, threads: int = 0):
     """The CTranslate2 Whisper model (int8 on the CPU), loaded once per process and thread count."""
+    with _load_lock:
+        return _load_encoder(name, threads)
+
+
+@lru_cache(maxsize=2)
+def _load_encoder(name: str, threads: int):
     import ctranslate2
 
     spec = ENCODERS[name]
