@@ -1,6 +1,7 @@
 """How well the face cVAE's speech path can tell a /p b m/ frame from the audio at all, in ~10 minutes.
 
     python bench/speech_probe.py [--corpus data/train/corpus] [--steps 4000] [--gold-only] [--keep 0.5]
+                                 [--front-end whisper-base] [--unseen pl,ru,uk,bg,hr,sl]
 
 The frequency stack, time stack and LSTM over S_{t-2..t} of the bundled face cVAE's sizes, with a
 logistic read-out instead of the mesh decoder, trained from scratch on the corpus' own /p b m/
@@ -77,13 +78,14 @@ def raw_clip(samples: np.ndarray, phones: list, cfg: CVAEConfig, encoded: np.nda
     return feats.astype(np.float32), windows, speech, positive
 
 
-def load_training(folder: Path, gold_only: bool, keep: float, cfg: CVAEConfig) -> tuple[list[Clip], list[dict]]:
-    """Training lines of the corpus (held-out speakers left out), with their index entries."""
+def load_training(folder: Path, gold_only: bool, keep: float, cfg: CVAEConfig, unseen: frozenset[str] = frozenset()
+                  ) -> tuple[list[Clip], list[dict]]:
+    """Training lines of the corpus (held-out speakers and the `unseen` languages left out), with their index entries."""
     index = json.loads((folder / "index.json").read_text())
     held_out = set(index["split"]["val"])
     clips, meta = [], []
     for i, e in enumerate(index["utterances"]):
-        if e["speaker"] in held_out or (gold_only and e["quality"] != "gold"):
+        if e["speaker"] in held_out or (gold_only and e["quality"] != "gold") or e.get("lang") in unseen:
             continue
         if keep < 1 and np.random.default_rng(i).random() >= keep:
             continue
@@ -173,12 +175,15 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--keep", type=float, default=1.0, help="train on this share of the lines (a fixed draw)")
     ap.add_argument("--front-end", default="mfcc_ssc", choices=("mfcc_ssc", *speech_encoder.ENCODERS),
                     help="what the probe hears (an encoder's corpus frames are cached by ./dev train)")
+    ap.add_argument("--unseen", default="", help="comma-separated languages left out of training (their langs rows "
+                    "then measure a language the probe never heard)")
     args = ap.parse_args(argv)
     cfg = cvae_config(args.front_end, 1)
+    unseen = frozenset(x.strip() for x in args.unseen.split(",") if x.strip())
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     t0 = time.time()
-    raw, meta = load_training(args.corpus, args.gold_only, args.keep, cfg)
+    raw, meta = load_training(args.corpus, args.gold_only, args.keep, cfg, unseen)
     if not raw:
         raise SystemExit(f"{args.corpus}: no training lines (build the corpus with ./dev train first)")
     stats = features.FeatureStats.fit([c[0] for c in raw])

@@ -138,7 +138,7 @@ class VOICE2FACE_PG_settings(bpy.types.PropertyGroup):
     intensity: FloatProperty(name="Intensity", default=1.0, min=0.0, max=2.0, subtype="FACTOR",
                              description="Scale of the generated motion around the rest pose (1 = as generated)")
     lip_seals: EnumProperty(
-        name="Lip Seals", default="PHONES",
+        name="Lip Seals", default="NONE",
         items=[("NONE", "Model Alone", "The model's own lips: it hears p, b and m in any language, fastest"),
                ("PHONES", "Phone Recognizer", "Also seal the lips where pocketsphinx's US-English phone recognizer "
                                               "hears p, b or m"),

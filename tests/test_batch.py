@@ -175,7 +175,7 @@ def test_folder_with_a_bad_file_then_resume(job):
     assert sorted(files) == ["act1%2Fhello.json", "bye.json"]
     doc = batch.read_curves(out / "curves" / "bye.json")
     assert doc["line"] == "bye" and doc["fps"] == 30 and doc["frame_count"] == 45
-    assert doc["channels"][0] == "jawOpen" and abs(doc["audio"]["seconds"] - 1.5) < 1e-6 and doc["lip_seals"] == "phones"
+    assert doc["channels"][0] == "jawOpen" and abs(doc["audio"]["seconds"] - 1.5) < 1e-6 and doc["lip_seals"] == "none"
     summary = json.loads((out / "summary.json").read_text())
     assert summary["failed"][0]["line"] == "broken" and sorted(summary["done"]) == ["act1/hello", "bye"]
     check_blend(out / "lines.blend", {"V2F_act1/hello": 30, "V2F_bye": 45})

@@ -68,7 +68,7 @@ def test_the_training_command_runs_under_torchrun(tmp_path):
     work = tmp_path / "train"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-                           "-m", "voice2face.core.training.cli", "--work", str(work), "--minutes", "3", "--real", "",
+                           "-m", "voice2face.core.training.cli", "--work", str(work), "--minutes", "6", "--real", "",
                            "--face-steps", "3", "--tongue-steps", "3", "--m2r-steps", "3", "--preset-steps", "2"],
                           env=env, timeout=600, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]

@@ -285,7 +285,7 @@ def move_stop_closures(audio: np.ndarray, sr: int, segs: list[tuple[float, float
         if s - start >= 0.01:
             out[i - 1] = (ps, start, pp)
             out[i] = (start, end, p)
-    return out
+    return [seg for seg in out if seg[1] > seg[0]]  # a pause the closure took whole is gone
 
 
 # ---------------------------------------------------------------------------- ctypes binding

@@ -9,7 +9,7 @@ Curve file (`<out>/curves/<line id>.json`, one per line; see docs/curve_format.m
     {"format": "voice2face-curves", "version": 1, "line": "<line id>", "fps": 30,
      "frame_count": n, "channels": ["jawOpen", ...], "values": [[v_ch0, v_ch1, ...], ...],
      "audio": {"path": "<as given>", "seconds": s}, "model": "<bundle sha1>", "preset": "<name>",
-     "lip_seals": "phones" | "english_words", "transcript": "<the line's text, or empty>"}
+     "lip_seals": "none" | "phones" | "english_words", "transcript": "<the line's text, or empty>"}
 
 `values[t][c]` is channel `channels[c]` at time t / fps seconds from the start of the audio,
 rounded to 6 decimals (rig values are in [0, 1]; jawOpen 1 = the jaw bone at JAW_MAX_ANGLE).
@@ -314,7 +314,7 @@ def read_curves(path: str | os.PathLike) -> dict:
     audio.number("seconds", lo=0.0)
     for key in ("line", "model", "preset"):
         doc.string(key)
-    doc.string("lip_seals", "phones")
+    doc.string("lip_seals", "phones")  # files from before the choice existed were phones
     doc.string("transcript", "")
     out = dict(doc.data)
     out["values"], out["fps"] = values.tolist(), int(fps) if fps.is_integer() else fps

@@ -54,7 +54,7 @@ PARTING = [FACE_CHANNELS.index(c) for c in ("mouthLowerDownLeft", "mouthLowerDow
                                             "mouthUpperUpRight", "mouthFunnel")]  # they open the lips whatever the jaw
 
 LIP_SEALS = ("none", "phones", "english_words")  # the Lip Seals choice: UI, CLI, curve files, ledger
-DEFAULT_LIP_SEALS = "phones"
+DEFAULT_LIP_SEALS = "none"  # the model alone: the seals add nothing measurable to this bundle (README "Figures")
 Segment = tuple[str, int, int]  # phone, first and last recognizer frame (inclusive)
 _LOCK = threading.Lock()        # the cached decoder, used by one caller at a time
 
