@@ -335,6 +335,7 @@ def main(argv=None) -> int:
     ap.add_argument("--baseline-lines", type=int, default=20, help="short lines the slow baseline runs on")
     ap.add_argument("--short-lines", type=int, default=200)
     ap.add_argument("--skip-hour", action="store_true")
+    ap.add_argument("--only-hour", action="store_true", help="only the hour of audio: peak memory and CPU")
     ap.add_argument("--lip-seals", default=DEFAULT_LIP_SEALS, choices=LIP_SEALS, help="whose p, b, m seal the lips")
     args = ap.parse_args(argv)
     os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="v2f-bench-blender-"))
@@ -345,6 +346,13 @@ def main(argv=None) -> int:
     from voice2face.weights_io.bundle import BUNDLED, cached_bundle
 
     long_path, shorts = make_audio(args.short_lines)
+    if args.only_hour:
+        hour = hour_check(long_path, args.threads)
+        c = hour["chunked"]
+        print(f"one hour of audio ({c['seconds'] / 3600:.2f} h, file -> curves, fresh process): peak RSS "
+              f"{c['peak_mb']:.0f} MB, {c['cpu'] / c['seconds']:.5f} CPU-s/audio-s; unchunked peak RSS "
+              f"{hour['unchunked']['peak_mb']:.0f} MB; max |chunked - unchunked| = {hour['max_diff']:.2e}")
+        return 0
     model = cached_bundle()
     fp = batch.bundle_fingerprint(BUNDLED)
     z = model.presets.get("neutral", np.zeros(model.face.cfg.z_dim, np.float32))

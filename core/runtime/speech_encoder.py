@@ -108,15 +108,26 @@ def _mel_filters() -> np.ndarray:
     return (bands * (2.0 / (edges[2:] - edges[:-2]))[:, None]).astype(np.float32)
 
 
+MEL_CHUNK = 6000  # log-mel frames (60 s) analysed at once: bounds the STFT's memory on hour-long audio, same result
+
+
 def log_mel(samples: np.ndarray) -> np.ndarray:
     """(80, len // 160) Whisper's log-mel spectrogram: periodic Hann STFT of 400 samples every 160
-    (reflect-padded, centred), power through the mel filters, log10, floored 8 below the loudest, (x + 4) / 4."""
+    (reflect-padded, centred), power through the mel filters, log10, floored 8 below the loudest, (x + 4) / 4.
+    Computed MEL_CHUNK frames at a time (each frame sees only its own 25 ms, so the values are the same)."""
     x = np.pad(np.asarray(samples, np.float32), N_FFT // 2, mode="reflect")
     window = (0.5 - 0.5 * np.cos(2.0 * np.pi * np.arange(N_FFT) / N_FFT)).astype(np.float32)
-    frames = np.lib.stride_tricks.sliding_window_view(x, N_FFT)[::MEL_HOP][:-1]
-    power = np.abs(np.fft.rfft(frames * window, axis=1)) ** 2
-    mel = np.log10(np.maximum(_mel_filters() @ power.T.astype(np.float32), 1e-10))
-    return ((np.maximum(mel, mel.max() - 8.0) + 4.0) / 4.0).astype(np.float32)
+    n = (len(x) - N_FFT) // MEL_HOP  # Whisper drops the last STFT frame
+    mel = np.empty((N_MELS, n), np.float32)
+    for lo in range(0, n, MEL_CHUNK):
+        hi = min(n, lo + MEL_CHUNK)
+        frames = np.lib.stride_tricks.sliding_window_view(x[lo * MEL_HOP:(hi - 1) * MEL_HOP + N_FFT], N_FFT)[::MEL_HOP]
+        power = np.abs(np.fft.rfft(frames * window, axis=1)) ** 2
+        mel[:, lo:hi] = np.log10(np.maximum(_mel_filters() @ power.T.astype(np.float32), 1e-10))
+    np.maximum(mel, mel.max() - 8.0, out=mel)
+    mel += 4.0
+    mel /= 4.0
+    return mel
 
 
 def lead_frames() -> int:
