@@ -482,7 +482,7 @@ def test_generate_with_a_damaged_model_bundle_names_the_file_and_field(scene, wo
 
 
 def test_a_bundle_written_with_the_old_version_key_still_loads(scene, work, bundle, speech):
-    """Bundles before the formats agreed on "version" (the bundled one) say "format_version"."""
+    """Bundles written before the formats agreed on "version" say "format_version"."""
     folder = _damaged_bundle(work, bundle, "manifest_missing")
     shutil.copy(bundle / "manifest.json", folder / "manifest.json")
     _edit_manifest(folder, lambda d: d.update(format_version=d.pop("version")))
@@ -491,7 +491,6 @@ def test_a_bundle_written_with_the_old_version_key_still_loads(scene, work, bund
     scene.voice2face.bundle_dir = str(folder)
     assert generate(head) == {"FINISHED"}
     check_keys(head, strip)
-    assert '"format_version": 1' in (ROOT / "weights_io" / "bundled" / "manifest.json").read_text()
 
 
 def _preset_doc(model):

@@ -86,8 +86,8 @@ def test_generation_seals_the_recognized_frames_even_after_a_style_correction(ti
     from voice2face.weights_io.presets import StyleChoice
 
     samples = eval_sets.read_clip(eval_sets.PS_DATA / "something.raw")  # "do something": an M the recognizer hears
-    curves = generate(tiny_model, samples)
-    assert np.array_equal(curves.seal, lip_seal.seal_weights(samples, len(curves.face)))
+    curves = generate(tiny_model, samples, lip_seals="phones")
+    assert np.array_equal(curves.seal, lip_seal.seal_weights(samples, len(curves.face), "phones"))
     sealed = curves.seal == 1
     assert sealed.any() and (metrics.lip_gap(curves.face)[sealed] < metrics.CLOSED_GAP_M).all()
     n = len(FACE_CHANNELS)

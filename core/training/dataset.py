@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import time
 from dataclasses import dataclass
@@ -53,6 +54,10 @@ def encoded_path(npz_path: Path, encoder: str) -> Path:
     return npz_path.parent.parent / "encoded" / encoder / f"{npz_path.stem}.npy"
 
 
+def _one_thread() -> None:
+    os.environ["OMP_NUM_THREADS"] = "1"
+
+
 def _encode_one(args: tuple[str, str]) -> None:
     npz_path, encoder = Path(args[0]), args[1]
     out = encoded_path(npz_path, encoder)
@@ -73,7 +78,9 @@ def cache_encoded(folder: Path, encoder: str, jobs: int = 2, log=print) -> None:
         return
     encoded_path(Path(todo[0]), encoder).parent.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    with ProcessPoolExecutor(jobs, initializer=os.environ.__setitem__, initargs=("OMP_NUM_THREADS", "1")) as pool:
+    # spawned, not forked: a process that already ran the encoder or torch holds thread pools a fork
+    # copies without their threads, and the child then waits on them forever
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_one_thread) as pool:
         for i, _ in enumerate(pool.map(_encode_one, [(p, encoder) for p in todo], chunksize=8), 1):
             if i % 500 == 0 or i == len(todo):
                 log(f"{encoder}: {i}/{len(todo)} encoded, {time.time() - t0:.0f} s")
