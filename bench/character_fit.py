@@ -139,7 +139,7 @@ def frame_labels(phones, n: int) -> np.ndarray:
 
 def template_curves(model, style, line, transcript: bool) -> np.ndarray:
     """Template face channels as Generate Lip Sync makes them (the lead's use case, style applied)."""
-    values = line_curves(model, line["samples"], style, "phones", line["text"] if transcript else None)
+    values = line_curves(model, line["samples"], style, transcript=line["text"] if transcript else None)
     return np.asarray(values[:, :len(FACE_CHANNELS)], np.float64)
 
 
