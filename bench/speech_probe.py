@@ -39,7 +39,7 @@ from voice2face.core.runtime.models import (
 )
 from voice2face.core.training import metrics
 from voice2face.core.training.cli import cvae_config
-from voice2face.core.training.dataset import encoded_path
+from voice2face.core.training.dataset import cached_encoding
 
 ROOT = Path(__file__).resolve().parents[1]
 THRESHOLDS = (0.2, 0.3, 0.4, 0.5)
@@ -91,8 +91,7 @@ def load_training(folder: Path, gold_only: bool, keep: float, cfg: CVAEConfig, u
             continue
         d = np.load(folder / "utt" / f"{e['id']}.npz")
         phones = list(zip(d["phones_start"].tolist(), d["phones_end"].tolist(), d["phones"].tolist()))
-        cached = encoded_path(folder / "utt" / f"{e['id']}.npz", cfg.front_end)
-        encoded = np.load(cached).astype(np.float32) if cached.exists() else None
+        encoded = cached_encoding(folder / "utt" / f"{e['id']}.npz", cfg)
         clips.append(raw_clip(audio.load_audio(folder / "utt" / f"{e['id']}.wav"), phones, cfg, encoded))
         meta.append(e)
     return clips, meta

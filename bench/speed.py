@@ -328,6 +328,13 @@ def print_table(results: dict) -> None:
               f"{r['base_audio_s']:.1f} s); max |batched - per-frame| = {r['max_diff']:.2e}")
 
 
+def print_hour(hour: dict) -> None:
+    c, u = hour["chunked"], hour["unchunked"]
+    print(f"one hour of audio ({c['seconds'] / 3600:.2f} h, file -> curves, fresh process): chunked peak RSS "
+          f"{c['peak_mb']:.0f} MB, {c['cpu'] / c['seconds']:.5f} CPU-s/audio-s; unchunked peak RSS "
+          f"{u['peak_mb']:.0f} MB; max |chunked - unchunked| = {hour['max_diff']:.2e}")
+
+
 def main(argv=None) -> int:
     from voice2face.core.runtime.lip_seals import DEFAULT_LIP_SEALS, LIP_SEALS
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -347,11 +354,7 @@ def main(argv=None) -> int:
 
     long_path, shorts = make_audio(args.short_lines)
     if args.only_hour:
-        hour = hour_check(long_path, args.threads)
-        c = hour["chunked"]
-        print(f"one hour of audio ({c['seconds'] / 3600:.2f} h, file -> curves, fresh process): peak RSS "
-              f"{c['peak_mb']:.0f} MB, {c['cpu'] / c['seconds']:.5f} CPU-s/audio-s; unchunked peak RSS "
-              f"{hour['unchunked']['peak_mb']:.0f} MB; max |chunked - unchunked| = {hour['max_diff']:.2e}")
+        print_hour(hour_check(long_path, args.threads))
         return 0
     model = cached_bundle()
     fp = batch.bundle_fingerprint(BUNDLED)
@@ -378,10 +381,7 @@ def main(argv=None) -> int:
     print_table(results)
     print(f"\npeak RSS of this bench process (bpy + torch + 200 lines keyed): {peak_bench:.0f} MB")
     if hour:
-        c, u = hour["chunked"], hour["unchunked"]
-        print(f"one hour of audio ({c['seconds'] / 3600:.2f} h, file -> curves, fresh process): chunked peak RSS "
-              f"{c['peak_mb']:.0f} MB, {c['cpu'] / c['seconds']:.5f} CPU-s/audio-s; unchunked peak RSS "
-              f"{u['peak_mb']:.0f} MB; max |chunked - unchunked| = {hour['max_diff']:.2e}")
+        print_hour(hour)
     print(f"time to first result in a fresh Blender: {first['wall']:.2f} s wall (import bpy {first['import_bpy']:.2f}, "
           f"register {first['register']:.2f}, model load {first['model_load']:.2f}, first 3.7 s line decoded, "
           f"inferred and keyed {first['first_line']:.2f})")

@@ -62,20 +62,23 @@ def _mel_to_hz(mel: np.ndarray) -> np.ndarray:
     return np.where(mel >= min_log_mel, min_log_hz * np.exp(logstep * (mel - min_log_mel)), f_sp * mel)
 
 
-@lru_cache(maxsize=1)
-def _filterbank() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mel triangles (peak 1), the FFT bin frequencies in Hz and each band's own centroid in Hz.
-
-    librosa.filters.mel(sr, n_fft, n_mels, norm=None): triangles between N_MELS + 2 Slaney-mel-spaced
-    edges from 0 Hz to Nyquist, built in float32 as librosa builds them."""
-    freqs = np.fft.rfftfreq(N_FFT, 1.0 / SAMPLE_RATE)
-    edges = _mel_to_hz(np.linspace(_hz_to_mel(0.0), _hz_to_mel(SAMPLE_RATE / 2.0), N_MELS + 2))
+def mel_triangles(n_fft: int, n_mels: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(n_mels, n_fft//2+1) mel triangles of peak 1, the FFT bin frequencies and the n_mels + 2 band edges in
+    Hz: librosa.filters.mel(SAMPLE_RATE, n_fft, n_mels, norm=None) before its float32 rounding, Slaney-mel-spaced
+    from 0 Hz to Nyquist. Whisper's log-mel uses them too (area-normalized)."""
+    freqs = np.fft.rfftfreq(n_fft, 1.0 / SAMPLE_RATE)
+    edges = _mel_to_hz(np.linspace(_hz_to_mel(0.0), _hz_to_mel(SAMPLE_RATE / 2.0), n_mels + 2))
     ramps = np.subtract.outer(edges, freqs)
     fdiff = np.diff(edges)
-    bands = np.zeros((N_MELS, len(freqs)), np.float32)
-    for i in range(N_MELS):
-        bands[i] = np.maximum(0, np.minimum(-ramps[i] / fdiff[i], ramps[i + 2] / fdiff[i + 1]))
-    bands = bands.astype(np.float64)
+    bands = np.maximum(0, np.minimum(-ramps[:-2] / fdiff[:-1, None], ramps[2:] / fdiff[1:, None]))
+    return bands, freqs, edges
+
+
+@lru_cache(maxsize=1)
+def _filterbank() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mel triangles (peak 1), the FFT bin frequencies in Hz and each band's own centroid in Hz."""
+    bands, freqs, _ = mel_triangles(N_FFT, N_MELS)
+    bands = bands.astype(np.float32).astype(np.float64)  # built in float32, as librosa builds them
     centres = bands @ freqs / bands.sum(axis=1)
     return bands, freqs, centres
 

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .audio import SAMPLE_RATE
-from .features import _hz_to_mel, _mel_to_hz
+from .features import mel_triangles
 
 N_FFT = 400
 MEL_HOP = 160  # 10 ms: the log-mel's frame rate
@@ -98,13 +98,7 @@ def _load_encoder(name: str, threads: int):
 @lru_cache(maxsize=1)
 def _mel_filters() -> np.ndarray:
     """(80, 201) Slaney-normalized mel triangles over 0-8 kHz: librosa.filters.mel(16000, 400, 80), Whisper's."""
-    freqs = np.fft.rfftfreq(N_FFT, 1.0 / SAMPLE_RATE)
-    edges = _mel_to_hz(np.linspace(_hz_to_mel(0.0), _hz_to_mel(SAMPLE_RATE / 2.0), N_MELS + 2))
-    ramps = np.subtract.outer(edges, freqs)
-    fdiff = np.diff(edges)
-    lower = -ramps[:-2] / fdiff[:-1, None]
-    upper = ramps[2:] / fdiff[1:, None]
-    bands = np.maximum(0, np.minimum(lower, upper))
+    bands, _, edges = mel_triangles(N_FFT, N_MELS)
     return (bands * (2.0 / (edges[2:] - edges[:-2]))[:, None]).astype(np.float32)
 
 

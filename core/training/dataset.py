@@ -54,6 +54,14 @@ def encoded_path(npz_path: Path, encoder: str) -> Path:
     return npz_path.parent.parent / "encoded" / encoder / f"{npz_path.stem}.npy"
 
 
+def cached_encoding(npz_path: Path, cfg: CVAEConfig) -> np.ndarray | None:
+    """The utterance's cached encoder frames for the cVAE's front end (float32), None if not cached or not an encoder."""
+    if cfg.front_end == "mfcc_ssc":
+        return None
+    cached = encoded_path(npz_path, cfg.front_end)
+    return np.load(cached).astype(np.float32) if cached.exists() else None
+
+
 def _one_thread() -> None:
     os.environ["OMP_NUM_THREADS"] = "1"
 
@@ -90,11 +98,7 @@ def load_utterance(npz_path: Path, cfg: CVAEConfig) -> Utterance:
     """One corpus utterance with the speech inputs of the cVAEs' front end (encoder frames from the cache)."""
     data = np.load(npz_path, allow_pickle=False)
     samples = audio.load_audio(npz_path.with_suffix(".wav"))
-    encoded = None
-    if cfg.front_end != "mfcc_ssc":
-        cached = encoded_path(npz_path, cfg.front_end)
-        encoded = np.load(cached).astype(np.float32) if cached.exists() else None
-    feats, windows = raw_speech_inputs(samples, cfg, encoded)
+    feats, windows = raw_speech_inputs(samples, cfg, cached_encoding(npz_path, cfg))
     n = features.frame_count(len(samples))
     face_rig = data["face"].astype(np.float32)
     if len(face_rig) != n:
