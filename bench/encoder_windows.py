@@ -8,6 +8,9 @@ holds. Two questions decide how `core/runtime/speech_encoder.py` windows audio:
   silence) gives? And what does each cost?
 - a batch of short lines: does packing several lines into one 30 s window (the way Whisper is fed)
   cost less CPU per audio second than one short window a line, and does it keep their frames?
+- a long line (the lines back to back): what do its pieces cut at the pauses (`speech_encoder.pieces`)
+  cost, against 10 s windows overlapping by 3 s (each frame kept from the window where it sits furthest
+  from an edge: the scheme before pieces)?
 Prints CPU seconds per audio second (process time, one thread) and the relative difference
 |a - b| / |b| of the lines' frames against each line encoded alone in its own short window.
 Audio: the real English dev clips (bench/eval_sets.py "real").
@@ -92,6 +95,23 @@ def main(argv: list[str] | None = None) -> None:
             rel_packed.append(_rel(out[a:a + n], alone[k][:n]))
     print(f"{'lines packed into shared 30 s windows':40s} {packed_cost / audio_s:16.4f} "
           f"{float(np.median(rel_packed)):22.3f}  (median over lines)")
+
+    long = np.concatenate(lines)
+    piece_cost = 0.0
+    for a, b in se.pieces(long):
+        mel = se.log_mel(np.concatenate([lead, long[a:b], lead]))
+        n = mel.shape[1] - mel.shape[1] % 2
+        piece_cost += min(_encode_mel(model, mel, int(np.ceil(n / 100) * 100), mel.min())[1] for _ in range(args.repeats))
+    mel = se.log_mel(np.concatenate([lead, long, lead]))
+    overlap_cost, n_windows = 0.0, 0
+    for start in range(0, mel.shape[1] - 300, 700):  # 10 s windows, 7 s apart
+        part = mel[:, start:start + se.MAX_WINDOW]
+        overlap_cost += min(_encode_mel(model, part, se.MAX_WINDOW, mel.min())[1] for _ in range(args.repeats))
+        n_windows += 1
+    long_s = len(long) / 16000
+    print(f"one long line, the lines back to back ({long_s:.1f} s):")
+    print(f"{'  pieces cut at its pauses':40s} {piece_cost / long_s:16.4f}  ({len(se.pieces(long))} windows)")
+    print(f"{'  10 s windows overlapping by 3 s':40s} {overlap_cost / long_s:16.4f}  ({n_windows} windows)")
 
 
 if __name__ == "__main__":

@@ -1,11 +1,13 @@
 """Lip-sync numbers of a model bundle on the held-out sets (DESIGN.md "How we measure", paper 4.2.1).
 
     python bench/eval_lipsync.py [--bundle DIR] [--preset neutral] [--sets tts,real,queen] [--full] [--untrained]
-                                 [--lip-seals phones|english_words] [--transcripts]
+                                 [--lip-seals phones|english_words] [--transcripts] [--join S]
 
 By default the TTS set is its quick fifth (every sentence once, the five flite voices taking turns:
 about 4 min of audio, under 2 min on 2 cores); --full runs all 300 clips (every voice speaks every
-sentence, about 20 min of audio). The other sets always run whole.
+sentence, about 20 min of audio). The other sets always run whole. `--join S` scores long lines: each
+speaker's clips are joined, in order, into lines of at least S seconds (a 60 s line is what the speed
+target is set on; the speech encoder cuts such audio into pieces, `speech_encoder.pieces`).
 
 For each set (bench/eval_sets.py: held-out flite voices with exact timings; real read English
 force-aligned by pocketsphinx; the 11 kHz cartoonish voice acting of Flight of the Amazon Queen's
@@ -127,6 +129,27 @@ def untrained_model(seed: int = 0) -> Voice2FaceModel:
         {"neutral": np.zeros(face.cfg.z_dim, np.float32)}).eval()
 
 
+def joined(items: list[eval_sets.EvalItem], seconds: float) -> list[eval_sets.EvalItem]:
+    """Each speaker's clips back to back, in order, as lines of at least `seconds` (the last may be shorter)."""
+    out, by_speaker = [], defaultdict(list)
+    for it in items:
+        by_speaker[it.speaker].append(it)
+    for speaker, clips in by_speaker.items():
+        parts: list[eval_sets.EvalItem] = []
+        for i, it in enumerate(clips):
+            parts.append(it)
+            if sum(p.duration_s for p in parts) >= seconds or i == len(clips) - 1:
+                phones, t = [], 0.0
+                for p in parts:
+                    phones += [(a + t, b + t, ph) for a, b, ph in p.phones]
+                    t += p.duration_s
+                out.append(eval_sets.EvalItem(f"{parts[0].id}+{len(parts) - 1}", np.concatenate([p.samples for p in parts]),
+                                              phones, parts[0].set, speaker, " ".join(p.text for p in parts),
+                                              timing=parts[0].timing))
+                parts = []
+    return out
+
+
 def evaluate_set(model: Voice2FaceModel, style: StyleChoice, items: list[eval_sets.EvalItem],
                  lip_seals: str = DEFAULT_LIP_SEALS, transcripts: bool = False) -> tuple[dict[str, Tally], float, list[str]]:
     """Tallies for rows "model", "ground truth", "all-zero rig"; seconds spent in generate; and the clips
@@ -194,7 +217,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--transcripts", action="store_true", help="seal on each clip's text, force-aligned (the "
                     "sets' own transcripts; a clip whose text cannot be used is sealed by --lip-seals)")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    ap.add_argument("--join", type=float, default=0.0, help="score lines of at least this many seconds, each "
+                    "speaker's clips joined in order (0: every clip alone)")
     args = ap.parse_args(argv)
+    if args.join and args.transcripts:
+        raise SystemExit("--join and --transcripts do not go together: a joined line's text is not aligned as one")
     wall = time.perf_counter()
     import torch
     if args.threads:
@@ -210,13 +237,16 @@ def main(argv: list[str] | None = None) -> None:
     style = choose_style(model, args.preset)
     print(f"model: {source}, preset {args.preset}, lip seals {'transcripts, else ' if args.transcripts else ''}"
           f"{args.lip_seals}, "
-          f"TTS set {'full' if args.full else 'quick (--full for all)'}")
+          f"TTS set {'full' if args.full else 'quick (--full for all)'}"
+          + (f", clips joined into lines of {args.join:g} s or more" if args.join else ""))
     gen_total, audio_total = 0.0, 0.0
     for name in [s.strip() for s in args.sets.split(",") if s.strip()]:
         t0 = time.perf_counter()
         items = eval_sets.load(name)
         if not args.full:
             items = eval_sets.quick_subset(items)
+        if args.join:
+            items = joined(items, args.join)
         load_s = time.perf_counter() - t0
         rows, gen_s, refused = evaluate_set(model, style, items, args.lip_seals, args.transcripts)
         gen_total += gen_s

@@ -155,3 +155,15 @@ def test_queen_set_is_the_held_out_characters_covered_by_phones():
     entry = next(e for e in queen.read_table() if e.name == name)
     assert np.array_equal(first.samples, queen.decode_sb(queen.read_entry(queen.QUEEN_1C, entry)))
     assert first.text == queen.subtitles()[name]
+
+
+def test_joined_lines_keep_each_clips_phones_at_its_place_in_the_line():
+    from voice2face.bench.eval_lipsync import joined
+    clips = [eval_sets.EvalItem(f"c{i}", np.full(16000 * (i + 1), i, np.float32), [(0.0, 0.5, "pau"), (0.5, 0.7, "m")],
+                                "tts", "kal" if i < 3 else "slt", f"line {i}") for i in range(4)]
+    lines = joined(clips, 2.5)
+    assert [(it.id, it.speaker, it.duration_s) for it in lines] == [("c0+1", "kal", 3.0), ("c2+0", "kal", 3.0),
+                                                                    ("c3+0", "slt", 4.0)]
+    first = lines[0]
+    assert first.phones == [(0.0, 0.5, "pau"), (0.5, 0.7, "m"), (1.0, 1.5, "pau"), (1.5, 1.7, "m")]
+    assert first.samples[16000] == 1 and first.text == "line 0 line 1"

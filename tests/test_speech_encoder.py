@@ -23,14 +23,23 @@ def test_log_mel_is_whispers():
     np.testing.assert_allclose(ours, theirs, atol=2e-5)
 
 
-@pytest.mark.parametrize("n_mel", [40, 2999, 3000, 3001, 5800, 9000, 12345])
-def test_windows_tile_the_audio_once(n_mel):
-    wins = speech_encoder._windows(n_mel)
-    kept = np.concatenate([np.arange(a, b) for _, _, a, b in wins])
-    assert np.array_equal(kept, np.arange(n_mel))
-    for start, length, keep_from, keep_to in wins:
-        assert length <= speech_encoder.MAX_WINDOW and start >= 0
-        assert start <= keep_from and keep_to <= start + length
+@pytest.mark.parametrize("seconds", [0.01, 5.0, 9.36, 9.4, 14.0, 31.7, 63.3])
+def test_pieces_tile_the_audio_once_on_the_20_ms_grid(seconds):
+    x = _speechlike(seconds)
+    cut = speech_encoder.pieces(x)
+    assert cut[0][0] == 0 and cut[-1][1] == len(x)
+    assert all(b == c for (_, b), (c, _) in zip(cut, cut[1:]))
+    for a, b in cut:
+        assert b - a <= speech_encoder.max_piece() and a % speech_encoder.HOP == 0
+    if len(x) > speech_encoder.max_piece():
+        assert all(b - a >= speech_encoder.MIN_PIECE_S * SAMPLE_RATE for a, b in cut[:-1])
+
+
+def test_long_audio_is_cut_in_its_pause():
+    pause = np.zeros(int(0.8 * SAMPLE_RATE), np.float32)
+    x = np.concatenate([_speechlike(6.2, seed=1), pause, _speechlike(7.0, seed=2)])
+    (_, cut), _ = speech_encoder.pieces(x)
+    assert 6.2 * SAMPLE_RATE < cut < 7.0 * SAMPLE_RATE
 
 
 def test_encoded_frames_cover_every_frames_window():
@@ -48,11 +57,39 @@ def test_encoded_frames_cover_every_frames_window():
     assert np.abs((centre - speech_encoder.lead_frames()) * 0.02 - t).max() <= 0.01 + 1e-9
 
 
-def test_long_audio_goes_in_several_windows_with_the_same_grid():
-    x = np.concatenate([_speechlike(20.0, seed=s) for s in range(3)])  # 60 s: three windows
-    frames = speech_encoder.encode(x)
-    assert frames.shape[0] == 2 * speech_encoder.lead_frames() + len(x) // speech_encoder.HOP
-    assert np.isfinite(frames).all() and np.abs(frames[-100:]).sum() > 0
+def test_long_audio_is_its_pieces_encoded_alone_on_one_grid():
+    x = np.concatenate([_speechlike(20.0, seed=s) for s in range(3)])  # 60 s: seven pieces or more
+    heard = []
+    frames = speech_encoder.encode(x, on_window=lambda done, total: heard.append((done, total)))
+    lead = speech_encoder.lead_frames()
+    assert frames.shape[0] == 2 * lead + len(x) // speech_encoder.HOP
+    cut = speech_encoder.pieces(x)
+    assert heard == [(i + 1, len(cut)) for i in range(len(cut))] and speech_encoder.window_count(x) == len(cut) > 6
+    for k in (0, 3, len(cut) - 1):
+        a, b = cut[k]
+        alone = speech_encoder.encode(x[a:b])
+        lo, hi = (0 if k == 0 else lead), (len(alone) if k == len(cut) - 1 else lead + (b - a) // speech_encoder.HOP)
+        np.testing.assert_array_equal(frames[a // speech_encoder.HOP + lo:a // speech_encoder.HOP + hi], alone[lo:hi])
+
+
+def test_an_exception_from_the_window_callback_stops_the_line():
+    from conftest import make_tiny_model
+    from voice2face.core.runtime.lines import line_curves
+    from voice2face.core.runtime.style import StyleChoice
+
+    class Stop(Exception):
+        pass
+
+    def stop(done, total):
+        heard.append(done)
+        raise Stop
+
+    heard = []
+    model = make_tiny_model("whisper-base")
+    with pytest.raises(Stop):
+        line_curves(model, _speechlike(25.0), StyleChoice(np.zeros(model.face.cfg.z_dim, np.float32), 1.0, "test"), "none",
+                    on_window=stop)
+    assert heard == [1]
 
 
 def test_a_model_hearing_the_encoder_generates_and_keeps_its_encoder_in_the_bundle(tmp_path):

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import torch
@@ -49,26 +49,30 @@ class RigCurves:
     seal: np.ndarray    # (n_frames,) lip_seals.seal_weights: re-applied after a style's rig correction
 
 
-def raw_speech_inputs(samples: np.ndarray, cfg: CVAEConfig, encoded: np.ndarray | None = None
-                      ) -> tuple[np.ndarray, np.ndarray]:
+OnWindow = Callable[[int, int], None]  # (done, total) after each speech-encoder window
+
+
+def raw_speech_inputs(samples: np.ndarray, cfg: CVAEConfig, encoded: np.ndarray | None = None,
+                      on_window: OnWindow | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per-bin features of a clip, not yet standardized, and the bin indices of every frame's window,
     for the cVAE's front end: MFCC + SSC bins (utterance-normalized) or speech-encoder frames
-    (`encoded`, when training has them cached). Row r of the windows is frame r - (CONTEXT - 1)'s."""
+    (`encoded`, when training has them cached; else `speech_encoder.encode`, reporting to `on_window`).
+    Row r of the windows is frame r - (CONTEXT - 1)'s."""
     n_frames = features.frame_count(len(samples))
     if cfg.front_end == "mfcc_ssc":
         feats, offset = features.padded_bin_features(samples)
         return features.normalize_utterance(feats, inplace=True), features.window_indices(n_frames, offset)
     if encoded is None:
-        encoded = speech_encoder.encode(samples, cfg.front_end)
+        encoded = speech_encoder.encode(samples, cfg.front_end, on_window)
     return encoded, features.window_indices(n_frames, speech_encoder.lead_frames(), speech_encoder.HOP,
                                             cfg.window_bins)
 
 
-def speech_inputs(samples: np.ndarray, stats: features.FeatureStats, cfg: CVAEConfig
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
+def speech_inputs(samples: np.ndarray, stats: features.FeatureStats, cfg: CVAEConfig,
+                  on_window: OnWindow | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Standardized per-bin features (n_bins, n_features) and the bin indices of every frame's window
     (n_frames + CONTEXT - 1, window_bins), as tensors: what the cVAEs read."""
-    feats, windows = raw_speech_inputs(samples, cfg)
+    feats, windows = raw_speech_inputs(samples, cfg, on_window=on_window)
     feats = stats.apply(feats, inplace=True)  # feats is ours
     return torch.from_numpy(np.ascontiguousarray(feats, np.float32)), torch.from_numpy(windows).long()
 
@@ -199,7 +203,7 @@ class _Clock:
 @torch.no_grad()
 def rig_curves(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None = None,
                timings: dict | None = None, frame_chunk: int | None = None, lip_seals: str = DEFAULT_LIP_SEALS,
-               transcript: str | None = None) -> RigCurves:
+               transcript: str | None = None, on_window: OnWindow | None = None) -> RigCurves:
     """The fast inference path: speech -> rig curves without ever forming a mesh.
 
     Batched over the whole clip, `frame_chunk` (FRAME_CHUNK) frames at a time: per chunk the
@@ -210,11 +214,12 @@ def rig_curves(model: Voice2FaceModel, samples: np.ndarray, z: np.ndarray | None
     them (`lip_seals.seal_weights`); those weights come first, so a transcript that cannot be used is
     refused before the network runs.
     `timings` (a dict), if given, accumulates CPU seconds for "features", "network", "mesh2rig"
-    and "phones" (the recognizer and the seal).
+    and "phones" (the recognizer and the seal); `on_window` hears each speech-encoder window as it is done
+    (a long line's progress; an exception it raises stops the line there).
     """
     clock = _Clock(timings)
     chunk = frame_chunk or FRAME_CHUNK
-    feats, windows = speech_inputs(samples, model.stats, model.face.cfg)
+    feats, windows = speech_inputs(samples, model.stats, model.face.cfg, on_window)
     fold = folded_heads(model)
     face_cond = model.face.condition(torch.as_tensor(_face_z(model, z)).reshape(1, -1), torch.tensor([GOLD]))
     tongue_cond = model.tongue.condition(torch.zeros(1, model.tongue.cfg.z_dim), torch.tensor([GOLD]))

@@ -11,10 +11,11 @@ downloaded: the parts are joined in memory and handed to CTranslate2.
 The window: CTranslate2 encodes a log-mel window of any length up to 30 s, and an encoder frame depends
 on the whole window (self-attention), so the model must hear windows like those it was trained on. A
 line of up to 10 s (with LEAD_S of silence before and after) is encoded in one window as long as the
-line, rounded up to whole seconds: a 3 s line pays for 4 s, not 30. Longer audio goes in 10 s windows
-overlapping by 2 x OVERLAP_S, each encoder frame taken from the window where it sits furthest from an
-edge: the corpus' lines are 1-10 s, so every window the model hears is one like those it learnt on, and
-short windows cost less per second than 30 s ones (`bench/encoder_windows.py`).
+line, rounded up to whole seconds: a 3 s line pays for 4 s, not 30. Longer audio is cut into pieces of
+4-9.4 s at its quietest moments (the pauses between sentences, where it has them) and each piece is
+encoded as a line of its own: the corpus' lines are 1-10 s, so every window the model hears is one like
+those it learnt on, nothing is encoded twice, and short windows cost less per second than 30 s ones
+(`bench/encoder_windows.py`; overlapping 10 s windows cost 1.4x the audio).
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ import threading
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -37,7 +39,8 @@ N_MELS = 80
 HOP = 2 * MEL_HOP  # 20 ms: the encoder halves the log-mel's frame rate
 MAX_WINDOW = 10 * SAMPLE_RATE // MEL_HOP  # log-mel frames of the longest window (Whisper's table holds 30 s)
 LEAD_S = 0.32  # silence before (and after) the audio: the first and last frames' windows exist
-OVERLAP_S = 1.5
+MIN_PIECE_S = 4.0  # the shortest piece long audio is cut into
+QUIET_S = 0.2  # the span whose loudness decides where long audio is cut
 
 
 @dataclass(frozen=True)
@@ -129,40 +132,78 @@ def lead_frames() -> int:
     return round(LEAD_S * SAMPLE_RATE / HOP)
 
 
-def _windows(n_mel: int) -> list[tuple[int, int, int, int]]:
-    """(start, length, keep_from, keep_to) in log-mel frames; keep_* are absolute and tile [0, n_mel)."""
-    if n_mel <= MAX_WINDOW:
-        length = min(MAX_WINDOW, math.ceil(n_mel / 100) * 100)  # whole seconds: few distinct shapes
-        return [(0, length, 0, n_mel)]
-    overlap = int(OVERLAP_S * SAMPLE_RATE / MEL_HOP)
-    step = MAX_WINDOW - 2 * overlap
-    out, start = [], 0
-    while True:
-        last = start + MAX_WINDOW >= n_mel
-        start = min(start, n_mel - MAX_WINDOW)
-        keep_from = 0 if not out else out[-1][3]
-        keep_to = n_mel if last else start + MAX_WINDOW - overlap
-        out.append((start, MAX_WINDOW, keep_from, keep_to))
-        if last:
-            return out
-        start += step
+def _window_length(n_mel: int) -> int:
+    """Log-mel frames of the window a line of `n_mel` frames is encoded in: whole seconds, few distinct shapes."""
+    return min(MAX_WINDOW, math.ceil(n_mel / 100) * 100)
 
 
-def encode(samples: np.ndarray, name: str = DEFAULT_ENCODER) -> np.ndarray:
-    """(lead_frames() + len(samples) // 320 + lead_frames(), dim) float32 encoder frames: frame lead_frames() + i
-    is audio time i * 20 ms. Silence of LEAD_S is added before and after the audio."""
+def max_piece() -> int:
+    """Samples of the longest audio encoded in one window, with its LEAD_S of silence either side (9.36 s)."""
+    return MAX_WINDOW * MEL_HOP - 2 * lead_frames() * HOP
+
+
+def pieces(samples: np.ndarray) -> list[tuple[int, int]]:
+    """(start, end) sample ranges that tile the audio, each encoded as a line of its own.
+
+    Audio up to `max_piece()` is one piece. Longer audio is cut at the quietest QUIET_S between
+    MIN_PIECE_S and `max_piece()` after the last cut (the middle of a pause, where a line has one), on the
+    20 ms grid, so every piece is a window like the corpus' lines and nothing is encoded twice."""
+    n = len(samples)
+    if n <= max_piece():
+        return [(0, n)]
+    m = n // HOP
+    energy = (np.asarray(samples[:m * HOP], np.float64).reshape(m, HOP) ** 2).mean(1)
+    k = max(1, round(QUIET_S * SAMPLE_RATE / HOP))
+    quiet = np.convolve(energy, np.ones(k) / k, mode="same")
+    longest, shortest = max_piece() // HOP, round(MIN_PIECE_S * SAMPLE_RATE / HOP)
+    cuts, start = [0], 0
+    while n - start * HOP > max_piece():
+        lo, hi = start + shortest, start + longest
+        if m - shortest > lo:
+            hi = min(hi, m - shortest)  # leave the last piece MIN_PIECE_S too, where the length allows
+        i = lo + int(np.argmin(quiet[lo:hi]))
+        j = i
+        while j + 1 < hi and quiet[j + 1] <= quiet[i]:
+            j += 1
+        start = (i + j) // 2
+        cuts.append(start)
+    return [(a * HOP, b * HOP if b < m else n) for a, b in zip(cuts, cuts[1:] + [m + 1])]
+
+
+def window_count(samples: np.ndarray) -> int:
+    """How many encoder windows `encode` runs for this audio (the progress a long line reports)."""
+    return len(pieces(samples))
+
+
+def _encode_piece(model, samples: np.ndarray) -> np.ndarray:
+    """Encoder frames of one piece of audio in one window, LEAD_S of silence added before and after."""
     import ctranslate2
 
-    model = load_encoder(name)
     lead = np.zeros(lead_frames() * HOP, np.float32)
     mel = log_mel(np.concatenate([lead, np.asarray(samples, np.float32), lead]))
     n_mel = mel.shape[1] - mel.shape[1] % 2
-    out = np.empty((n_mel // 2, ENCODERS[name].dim), np.float32)
-    for start, length, keep_from, keep_to in _windows(n_mel):
-        window = np.zeros((1, N_MELS, length), np.float32)
-        piece = mel[:, start:start + length]
-        window[0, :, :piece.shape[1]] = piece
-        window[0, :, piece.shape[1]:] = mel.min()  # the floor: the log-mel of the digital silence around the audio
-        frames = np.asarray(model.encode(ctranslate2.StorageView.from_array(window)))[0]
-        out[keep_from // 2:keep_to // 2] = frames[(keep_from - start) // 2:(keep_to - start) // 2]
+    window = np.full((1, N_MELS, _window_length(n_mel)), mel.min(), np.float32)  # the floor: digital silence
+    piece = mel[:, :window.shape[2]]
+    window[0, :, :piece.shape[1]] = piece
+    return np.asarray(model.encode(ctranslate2.StorageView.from_array(window)))[0][:n_mel // 2]
+
+
+def encode(samples: np.ndarray, name: str = DEFAULT_ENCODER,
+           on_window: Callable[[int, int], None] | None = None) -> np.ndarray:
+    """(lead_frames() + len(samples) // 320 + lead_frames(), dim) float32 encoder frames: frame lead_frames() + i
+    is audio time i * 20 ms. Silence of LEAD_S is added before and after the audio (and each of its `pieces`).
+
+    `on_window(done, total)` is called after each window: a long line's progress, and the place to stop
+    it (an exception it raises ends the encoding)."""
+    model = load_encoder(name)
+    cut = pieces(samples)
+    lead = lead_frames()
+    out = np.empty((2 * lead + len(samples) // HOP, ENCODERS[name].dim), np.float32)
+    for i, (a, b) in enumerate(cut):
+        frames = _encode_piece(model, samples[a:b])
+        first = 0 if i == 0 else lead  # the first piece's lead is the audio's; the others' are dropped
+        last = len(frames) if i == len(cut) - 1 else lead + (b - a) // HOP
+        out[a // HOP + first:a // HOP + last] = frames[first:last]
+        if on_window is not None:
+            on_window(i + 1, len(cut))
     return out
