@@ -3,9 +3,10 @@
 `execute` (headless, scripts, tests) runs the line synchronously and prints each stage with its CPU
 time. From the UI, a line longer than MODAL_MIN_SECONDS runs modally: the scene is read and checked
 first (`lipsync.gather`), the bpy-free `lipsync.compute` runs on a worker thread, and a timer shows
-its progress in the status bar and the panel; Esc (or right click) cancels with the scene untouched
-(nothing is keyed before the end). Modal handlers never fire headless, so `invoke` falls back to
-`execute` there, as Optimize Style does.
+its progress in the status bar and the panel, window by window of the speech encoder; Esc (or right
+click) cancels with the scene untouched (nothing is keyed before the end) and stops the worker at its
+next window or stage. Modal handlers never fire headless, so `invoke` falls back to `execute` there, as
+Optimize Style does.
 """
 from __future__ import annotations
 
@@ -39,27 +40,61 @@ def log(msg: str) -> None:
     print(f"Voice2Face: {msg}", flush=True)
 
 
+def start_loading(context) -> None:
+    """Before a click's own work imports torch: the speech encoder starts loading on another thread
+    (a no-op once the panel has started it)."""
+    from ..weights_io.warm_up import warm_up
+    warm_up(context.scene.voice2face.bundle_dir)
+
+
+class LineCancelled(Exception):
+    """Esc was pressed: the worker stops at its next encoder window or stage, and nothing is keyed."""
+
+
+WINDOW_WEIGHT = 4  # an encoder window (<= 10 s of speech) costs about four network chunks' updates
+
+
 class StageClock(dict):
-    """The `timings` dict that `line_curves` fills (CPU s per stage), counting its updates as progress.
+    """The `timings` dict that `line_curves` fills (CPU s per stage), counting its updates as progress,
+    and its `window` callback (one per speech-encoder window); both stop the line once `cancelled`.
 
     rig_curves laps "features" and "phones" once, "network" and "mesh2rig" once per frame chunk, and
-    "phones" again for the seal: `expected` updates in all. Progress is a share of those, capped
-    below 1 until the result is in."""
+    "phones" again for the seal; the encoder reports each window: `expected` updates in all. Progress is
+    a share of those, capped below 1 until the result is in."""
 
-    def __init__(self, n_frames: int, on_stage=None):
+    def __init__(self, n_frames: int, n_windows: int, on_stage=None, on_window=None):
         super().__init__()
         from ..core.runtime.inference import FRAME_CHUNK
-        self.expected = 3 + 2 * max(1, math.ceil(n_frames / FRAME_CHUNK))
+        self.expected = 3 + 2 * max(1, math.ceil(n_frames / FRAME_CHUNK)) + WINDOW_WEIGHT * n_windows
         self.updates = 0
         self.stage = "reading"
-        self.on_stage = on_stage
+        self.on_stage, self.on_window = on_stage, on_window
+        self.cancelled = False
+
+    @classmethod
+    def for_job(cls, job, on_stage=None, on_window=None) -> "StageClock":
+        from ..core.runtime.speech_encoder import window_count
+        n_windows = window_count(job.samples) if job.model.face.cfg.front_end != "mfcc_ssc" else 0
+        return cls(len(job.frames), n_windows, on_stage, on_window)
+
+    def _check(self) -> None:
+        if self.cancelled:
+            raise LineCancelled()
 
     def __setitem__(self, stage, seconds):
+        self._check()
         super().__setitem__(stage, seconds)
         self.updates += 1
         self.stage = stage
         if self.on_stage is not None:
             self.on_stage(stage, seconds)
+
+    def window(self, done: int, total: int) -> None:
+        self._check()
+        self.updates += WINDOW_WEIGHT
+        self.stage = f"hearing {done}/{total}"
+        if self.on_window is not None:
+            self.on_window(done, total)
 
     @property
     def fraction(self) -> float:
@@ -75,15 +110,18 @@ class LineWorker:
     def __init__(self, job, clock: StageClock):
         from .lipsync import compute
         self.job, self.clock, self.curves, self.error = job, clock, None, None
-        self.cancelled = False
         self.thread = threading.Thread(target=self._run, args=(compute,), daemon=True, name="voice2face-line")
         self.thread.start()
 
     def _run(self, compute) -> None:
         try:
-            self.curves = compute(self.job, self.clock)
+            self.curves = compute(self.job, self.clock, self.clock.window)
         except BaseException as err:  # handed to the UI thread, which reports it
             self.error = err
+
+    def cancel(self) -> None:
+        """Stop at the next window or stage; the line's result, if it is already in, is dropped."""
+        self.clock.cancelled = True
 
     @property
     def done(self) -> bool:
@@ -108,8 +146,9 @@ class VOICE2FACE_OT_generate_lipsync(bpy.types.Operator):
 
     # synchronous path ----------------------------------------------------------------------------
     def execute(self, context):
-        from .lipsync import gather
         t0 = time.perf_counter()
+        start_loading(context)
+        from .lipsync import gather
         try:
             job = gather(context, self.strip)
         except errors() as err:
@@ -120,9 +159,16 @@ class VOICE2FACE_OT_generate_lipsync(bpy.types.Operator):
     def _run_sync(self, job, t0: float):
         from .lipsync import compute, key
         log(f"'{job.strip_name}': {len(job.samples) / 16000:.1f} s of audio read in {time.perf_counter() - t0:.2f} s")
-        clock = StageClock(len(job.frames), lambda stage, s: log(f"  {stage} done ({s:.2f} CPU s)"))
+        last = [time.perf_counter()]
+
+        def heard(done: int, total: int) -> None:  # a long line: say how far, every few seconds
+            if total > 1 and (done == total or time.perf_counter() - last[0] > 2.0):
+                last[0] = time.perf_counter()
+                log(f"  hearing: window {done} of {total}")
+
+        clock = StageClock.for_job(job, lambda stage, s: log(f"  {stage} done ({s:.2f} CPU s)"), heard)
         try:
-            curves = compute(job, clock)
+            curves = compute(job, clock, clock.window)
         except errors() as err:
             self.report({"ERROR"}, str(err))
             return {"CANCELLED"}
@@ -135,8 +181,9 @@ class VOICE2FACE_OT_generate_lipsync(bpy.types.Operator):
     def invoke(self, context, event):
         if bpy.app.background or context.window is None:
             return self.execute(context)
-        from .lipsync import gather
         self._t0 = time.perf_counter()
+        start_loading(context)
+        from .lipsync import gather
         try:
             job = gather(context, self.strip)
         except errors() as err:
@@ -144,14 +191,14 @@ class VOICE2FACE_OT_generate_lipsync(bpy.types.Operator):
             return {"CANCELLED"}
         if len(job.samples) / 16000 < MODAL_MIN_SECONDS:
             return self._run_sync(job, self._t0)
-        self._worker = LineWorker(job, StageClock(len(job.frames)))
+        self._worker = LineWorker(job, StageClock.for_job(job))
         modal.start(self, context, 100, 0.1)
         self._show(context, 0.0, "reading")
         return {"RUNNING_MODAL"}
 
     def modal(self, context, event):
         if event.type in {"ESC", "RIGHTMOUSE"}:
-            self._worker.cancelled = True  # the thread finishes on its own; its result is dropped
+            self._worker.cancel()  # the thread stops at its next window or stage; nothing is keyed
             self._end_modal(context)
             self.report({"WARNING"}, f"Generate Lip Sync cancelled on '{self._worker.job.strip_name}'; "
                                      "nothing was keyed")
@@ -195,5 +242,5 @@ class VOICE2FACE_OT_generate_lipsync(bpy.types.Operator):
 
     def cancel(self, context):
         if self._worker is not None:
-            self._worker.cancelled = True
+            self._worker.cancel()
         self._end_modal(context)

@@ -25,7 +25,7 @@ import bpy
 import numpy as np
 
 from . import modal
-from .generate import LineWorker, StageClock, errors, log
+from .generate import LineWorker, StageClock, errors, log, start_loading
 
 SOURCE_PROP = "voice2face_source"  # on a line's Action: what it was generated from (for Skip Done)
 NLA_TRACK = "Voice2Face"
@@ -227,6 +227,7 @@ class VOICE2FACE_OT_generate_all(bpy.types.Operator):
         return context.scene is not None and hasattr(context.scene, "voice2face")
 
     def _start(self, context) -> bool:
+        start_loading(context)
         try:
             self._run = Run(context)
         except errors() as err:
@@ -242,7 +243,7 @@ class VOICE2FACE_OT_generate_all(bpy.types.Operator):
         run = self._run
         for i, (job, key) in enumerate(run.jobs):
             try:
-                curves = compute(job, StageClock(len(job.frames)))
+                curves = compute(job)
             except errors() as err:  # nothing keyed yet for this line; the ones before stay
                 self.report({"ERROR"}, f"Strip '{job.strip_name}': {err}")
                 return {"CANCELLED"} if not run.done else {"FINISHED"}
@@ -264,12 +265,14 @@ class VOICE2FACE_OT_generate_all(bpy.types.Operator):
     def _next(self) -> None:
         run = self._run
         i = len(run.done)
-        self._worker = LineWorker(run.jobs[i][0], StageClock(len(run.jobs[i][0].frames))) if i < run.total else None
+        self._worker = LineWorker(run.jobs[i][0], StageClock.for_job(run.jobs[i][0])) if i < run.total else None
 
     def modal(self, context, event):
         run = self._run
         if event.type in {"ESC", "RIGHTMOUSE"}:
             self._end_modal(context)
+            if self._worker is not None:
+                self._worker.cancel()  # the line under way stops at its next window; it is not keyed
             n = len(run.done)
             if run.placement == "MERGED" or n == 0:
                 self.report({"WARNING"}, "Generate All cancelled; nothing was keyed")
@@ -305,4 +308,6 @@ class VOICE2FACE_OT_generate_all(bpy.types.Operator):
         gen.progress, gen.status = -1.0, ""
 
     def cancel(self, context):
+        if self._worker is not None:
+            self._worker.cancel()
         self._end_modal(context)

@@ -100,9 +100,10 @@ def gather(context, strip_name: str = "") -> LineJob:
                    frames, times)
 
 
-def compute(job: LineJob, timings: dict | None = None) -> np.ndarray:
-    """The line's rig curves at the model's rate (bpy-free: safe off the UI thread)."""
-    return line_curves(job.model, job.samples, job.style, job.lip_seals, job.transcript, timings)
+def compute(job: LineJob, timings: dict | None = None, on_window=None) -> np.ndarray:
+    """The line's rig curves at the model's rate (bpy-free: safe off the UI thread); `timings` and
+    `on_window` as `line_curves` takes them."""
+    return line_curves(job.model, job.samples, job.style, job.lip_seals, job.transcript, timings, on_window)
 
 
 def key(job: LineJob, curves: np.ndarray, seconds: float) -> LipSyncResult:

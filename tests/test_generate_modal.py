@@ -87,10 +87,20 @@ def drive(op_cls, head, props, events, wait_for_worker=False):
 
 
 # ------------------------------------------------------------------------------------ Generate Lip Sync
-def test_modal_generate_shows_progress_and_esc_leaves_the_scene_untouched(scene):
+def long_line(folder: Path, seconds: float) -> Path:
+    """The sample line repeated to `seconds`: a line the speech encoder hears in several windows."""
+    import soundfile as sf
+    x, sr = sf.read(SAMPLE, dtype="float32")
+    path = folder / f"long_{seconds:g}.wav"
+    sf.write(path, np.tile(x, int(np.ceil(seconds * sr / len(x))))[:int(seconds * sr)], sr)
+    return path
+
+
+def test_modal_generate_shows_progress_and_esc_leaves_the_scene_untouched(scene, tmp_path):
+    from voice2face.operators.generate import LineCancelled
     from voice2face.operators.generate import VOICE2FACE_OT_generate_lipsync as Op
     head = add_head()
-    add_strip(scene, "line", 1)
+    add_strip(scene, "line", 1, path=long_line(tmp_path, 40.0))
     before = state()
     results, calls, status, op = drive(Op, head, {"strip": ""}, ["TIMER", "MOUSEMOVE", "ESC"])
     assert results == [{"RUNNING_MODAL"}, {"RUNNING_MODAL"}, {"PASS_THROUGH"}, {"CANCELLED"}]
@@ -99,8 +109,9 @@ def test_modal_generate_shows_progress_and_esc_leaves_the_scene_untouched(scene)
     assert calls[-2:] == ["timer_remove", "progress_end"]
     assert scene.voice2face.generation.progress == -1.0
     assert op.reports[-1][0] == {"WARNING"} and "nothing was keyed" in op.reports[-1][1]
-    op._worker.thread.join(timeout=120)  # the worker finishes; its result is dropped
-    assert op._worker.curves is not None and state() == before
+    op._worker.thread.join(timeout=120)  # the worker stops at its next encoder window, before the end
+    assert isinstance(op._worker.error, LineCancelled) and op._worker.curves is None
+    assert op._worker.clock.updates < op._worker.clock.expected and state() == before
 
 
 def test_modal_generate_keys_what_the_synchronous_path_keys(scene):

@@ -23,12 +23,11 @@ from ..core.runtime.files import VERSION_KEY, FileFormatError, JsonObject, read_
 from ..core.runtime.inference import Voice2FaceModel
 from ..core.runtime.models import CVAE, CVAEConfig, FaceMesh2Rig
 from ..core.runtime.tongue_mesh2rig import TongueMesh2Rig
+from . import BUNDLED, MANIFEST
 
 FORMAT = "voice2face-bundle"
 VERSION = 1  # written as "version"; bundles from before read as "format_version" (the bundled one)
-MANIFEST = "manifest.json"
 TENSORS = "model.safetensors"
-BUNDLED = Path(__file__).resolve().parent / "bundled"
 
 
 class BundleError(FileFormatError):

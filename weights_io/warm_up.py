@@ -1,37 +1,50 @@
-"""Load the model and its speech encoder in the background before the first click.
+"""Load the model and its speech encoder in the background, before or beside the first click's work.
 
-Why: a fresh Blender's first Generate otherwise waits for torch's import, the weights, the encoder and
-its first window (about 4 s, `bench/first_result.py`), while the user is still choosing a strip. The
-sidebar panel starts this when it is first drawn; the click then finds everything loaded, or waits only
-for what is left (`cached_bundle` and `load_encoder` hold locks, so nothing loads twice). Not imported by
-anything heavy: the panel imports this module on every draw.
+Why: a fresh Blender's first Generate otherwise waits for torch's import, the weights, then the encoder
+and its first window, one after the other (`bench/first_result.py`). The sidebar panel starts this when
+it is first drawn, so a click finds everything loaded or waits only for what is left (`cached_bundle` and
+`load_encoder` hold locks, so nothing loads twice); Generate starts it too, so that on a click made the
+moment Blender opens the encoder (which needs no torch) loads on the second core while the click imports
+torch. Not imported by anything heavy: the panel imports this module on every draw.
 """
 from __future__ import annotations
 
+import json
 import threading
+from pathlib import Path
+
+from . import BUNDLED, MANIFEST
 
 _started: set[str] = set()
 _lock = threading.Lock()
 
 
 def warm_up(folder: str = "") -> None:
-    """Start loading the bundle in `folder` ("": the bundled one) and its encoder, once per folder and
-    process; returns at once."""
+    """Start loading the bundle in `folder` ("": the bundled one) and the speech encoder its manifest
+    names, each on a thread of its own, once per folder and process; returns at once."""
     with _lock:
         if folder in _started:
             return
         _started.add(folder)
-    threading.Thread(target=_load, args=(folder,), name="voice2face-warm-up", daemon=True).start()
+    for target in (_load_encoder, _load_bundle):
+        threading.Thread(target=target, args=(folder,), name="voice2face-warm-up", daemon=True).start()
 
 
-def _load(folder: str) -> None:
+def _load_encoder(folder: str) -> None:
     import numpy as np
 
     from ..core.runtime import speech_encoder
-    from .bundle import BUNDLED, cached_bundle
     try:
-        model = cached_bundle(folder or BUNDLED)
-        if model.face.cfg.front_end != "mfcc_ssc":
-            speech_encoder.encode(np.zeros(speech_encoder.SAMPLE_RATE, np.float32), model.face.cfg.front_end)
+        front_end = json.loads((Path(folder or BUNDLED) / MANIFEST).read_text())["face_cvae"]["front_end"]
+        if front_end in speech_encoder.ENCODERS:  # its first window sets up what every later one reuses
+            speech_encoder.encode(np.zeros(speech_encoder.SAMPLE_RATE, np.float32), front_end)
     except Exception:  # noqa: BLE001 - a bad bundle is reported by the click that needs it, with its reason
+        return
+
+
+def _load_bundle(folder: str) -> None:
+    from .bundle import cached_bundle
+    try:
+        cached_bundle(folder or BUNDLED)
+    except Exception:  # noqa: BLE001 - as above
         return
