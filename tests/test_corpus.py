@@ -348,3 +348,28 @@ def test_real_speech_lines_are_silver_with_whole_speakers_held_out(tmp_path, mon
     assert str(d["quality"]) == "silver" and d["face"].shape[0] == 48
     again = corpus.add_real_speech(tmp_path, {"queen": 1.0}, 0, 0.5)[1]
     assert again == entries
+
+
+def test_joined_lines_are_training_lines_back_to_back_resting_in_the_pause(tmp_path):
+    from voice2face.core.corpus import joined
+    index = corpus.build(tmp_path, minutes=0.6, seed=0, engines=("espeak",))
+    lines = [dict(u, speaker="one", split="train") for u in index["utterances"] if u["duration_s"] < 3.5]
+    lines.append(dict(lines[0], id="zz-held-out", split="val"))
+    groups = joined.plan(lines, seed=0, share=1.0)
+    assert groups and all(1 < len(g) <= 3 and "zz-held-out" not in [e["id"] for e in g] for g in groups)
+    made = joined.add_joined(tmp_path, lines, seed=0, share=1.0)
+    mtimes = {p: p.stat().st_mtime_ns for p in (tmp_path / "utt").iterdir()}
+    assert joined.add_joined(tmp_path, lines, seed=0, share=1.0) == made  # resumed: nothing rewritten
+    assert {p: p.stat().st_mtime_ns for p in (tmp_path / "utt").iterdir()} == mtimes
+    for u, group in zip(made, groups):
+        assert u["joined"] == len(group) and u["duration_s"] <= joined.MAX_S + 1e-6
+        x, _ = sf.read(tmp_path / "utt" / f"{u['id']}.wav", dtype="float32")
+        first, _ = sf.read(tmp_path / "utt" / f"{group[0]['id']}.wav", dtype="float32")
+        assert np.abs(x[:len(first)] - first).max() < 1e-4  # 16-bit PCM both
+        with np.load(tmp_path / "utt" / f"{u['id']}.npz") as z:
+            assert len(z["face"]) == u["n_frames"]
+            end = len(first) / 16000
+            gap = [(a, b) for a, b, p in zip(z["phones_start"], z["phones_end"], z["phones"]) if p == "pau" and a >= end - 1e-6][0]
+            assert gap[1] - gap[0] >= joined.PAUSE_S[0] - 1e-6
+            mid = int((gap[0] + gap[1]) / 2 * 30)
+            assert np.abs(z["face"][mid]).max() < 0.05  # the face rests in the pause

@@ -599,7 +599,9 @@ def build(out: Path, minutes: float, seed: int = 0, jobs: int = 2,
             print(f"[corpus] {done_s / 60:.1f}/{minutes:.1f} min, {len(entries)} utts, "
                   f"{elapsed:.0f} s elapsed, ~{left:.0f} s left", flush=True)
     real_speakers, real_entries = add_real_speech(out, real or {}, seed, augment_share)
-    entries = sorted(entries + real_entries, key=lambda e: e["id"])
+    from .joined import add_joined  # it builds on this module's lines
+    entries += real_entries
+    entries = sorted(entries + add_joined(out, entries, seed), key=lambda e: e["id"])
     return write_index(out, speakers + real_speakers, entries, seed, engines, augment_share)
 
 
