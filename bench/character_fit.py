@@ -2,7 +2,7 @@
 
     python bench/character_fit.py [--sheet out.png] [--quick]
 
-Imports /work/shared/heads/RPM_Template_Mesh_XR.glb with Blender's glTF importer (as a user
+Imports tests/data/heads/RPM_Template_Mesh_XR.glb (the shared avatar) with Blender's glTF importer (as a user
 would), fits it once with `voice2face.fit_character`, builds a viseme-only variant from its ARKit
 keys (15 Oculus visemes, ARKit keys removed) and fits that, fits the template head, then speaks
 the `real` eval set (pocketsphinx-testdata English) and samples/sample_line.wav through the
@@ -40,8 +40,8 @@ from voice2face.core.runtime.phones import BILABIALS, is_silence, normalize  # n
 from voice2face.weights_io.bundle import BUNDLED, cached_bundle  # noqa: E402
 from voice2face.weights_io.presets import choose_style  # noqa: E402
 
-AVATAR = Path("/work/shared/heads/RPM_Template_Mesh_XR.glb")
 ROOT = Path(__file__).resolve().parents[1]
+AVATAR = ROOT / "tests" / "data" / "heads" / "RPM_Template_Mesh_XR.glb"  # MIT, Ready Player Me; LICENSE.md beside it
 OPEN_VOWELS = frozenset({"aa", "ae", "ah", "ao", "aw", "ay"})
 MEET_MM = 1.0
 # Oculus visemes as fixed mixes of ARKit keys (a common conversion; sil is the rest pose)

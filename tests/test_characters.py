@@ -16,9 +16,8 @@ from voice2face.core.runtime import name_map  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "samples" / "sample_line.wav"
 FPS = 24
-AVATAR_NAME = "heads/RPM_Template_Mesh_XR.glb"  # MIT, Ready Player Me; its LICENSE.md lies beside it
-AVATAR = next((p / "shared" / AVATAR_NAME for p in ROOT.parents if (p / "shared" / AVATAR_NAME).exists()), None)
-needs_avatar = pytest.mark.skipif(AVATAR is None, reason=f"shared/{AVATAR_NAME} not found beside the checkout")
+AVATAR = ROOT / "tests" / "data" / "heads" / "RPM_Template_Mesh_XR.glb"  # MIT, Ready Player Me; LICENSE.md beside it
+needs_avatar = pytest.mark.skipif(not AVATAR.exists(), reason=f"{AVATAR} is missing")
 
 
 pytestmark = pytest.mark.usefixtures("addon")

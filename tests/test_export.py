@@ -12,7 +12,7 @@ from voice2face.core.runtime import live_link
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "samples" / "sample_line.wav"
-RPM = Path("/work/shared/heads/RPM_Template_Mesh_XR.glb")  # MIT; its license lies beside it
+RPM = ROOT / "tests" / "data" / "heads" / "RPM_Template_Mesh_XR.glb"  # MIT, Ready Player Me; LICENSE.md beside it
 
 # The header row of Live Link Face recordings as published by tools that read them (e.g. the Blender
 # Live Link Face animator built on PyLiveLinkFace, and Flutter/Dart CSV viseme loaders): copied here
