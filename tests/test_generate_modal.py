@@ -149,6 +149,16 @@ def test_headless_invoke_runs_synchronously_and_prints_progress(scene, capfd):
         assert words in out, out
 
 
+def test_headless_long_line_prints_how_far_the_encoder_is(scene, capfd, tmp_path):
+    head = add_head()
+    add_strip(scene, "long", 1, path=long_line(tmp_path, 20.0))
+    with ctx(head):
+        assert bpy.ops.voice2face.generate_lipsync() == {"FINISHED"}
+    out = capfd.readouterr().out
+    import re
+    assert re.search(r"hearing: window (\d+) of \1\b", out) and "window 1 of 1" not in out, out
+
+
 # ------------------------------------------------------------------------------------------ Generate All
 def dialogue(scene):
     """Two lines of Anna on channel 2, one of Bob on channel 3 (overlapping Anna's first)."""
