@@ -152,7 +152,10 @@ def pieces(samples: np.ndarray) -> list[tuple[int, int]]:
     if n <= max_piece():
         return [(0, n)]
     m = n // HOP
-    energy = (np.asarray(samples[:m * HOP], np.float64).reshape(m, HOP) ** 2).mean(1)
+    frames = np.asarray(samples[:m * HOP], np.float32).reshape(m, HOP)
+    energy = np.empty(m, np.float64)
+    for lo in range(0, m, MEL_CHUNK):  # in blocks: an hour's samples in float64 would be half a GB
+        energy[lo:lo + MEL_CHUNK] = (frames[lo:lo + MEL_CHUNK].astype(np.float64) ** 2).mean(1)
     k = max(1, round(QUIET_S * SAMPLE_RATE / HOP))
     quiet = np.convolve(energy, np.ones(k) / k, mode="same")
     longest, shortest = max_piece() // HOP, round(MIN_PIECE_S * SAMPLE_RATE / HOP)
