@@ -67,6 +67,7 @@ stages = dict(re.findall(r"  (\w+) done \(([0-9.]+) CPU s\)", buf.getvalue()))
 print("RESULT " + json.dumps({"wall": T, "stages_cpu": stages, "ok": list(r) == ["FINISHED"]}))
 """
 
+
 def make_line(seconds: float) -> Path:
     """The sample line repeated to `seconds` (speech throughout), as a 16 kHz WAV."""
     import numpy as np

@@ -59,23 +59,18 @@ class StageClock(dict):
     and its `window` callback (one per speech-encoder window); both stop the line once `cancelled`.
 
     rig_curves laps "features" and "phones" once, "network" and "mesh2rig" once per frame chunk, and
-    "phones" again for the seal; the encoder reports each window: `expected` updates in all. Progress is
-    a share of those, capped below 1 until the result is in."""
+    "phones" again for the seal; the encoder reports each window, and its first report (which comes
+    before any stage) says how many: `expected` updates in all. Progress is a share of those, capped
+    below 1 until the result is in."""
 
-    def __init__(self, n_frames: int, n_windows: int, on_stage=None, on_window=None):
+    def __init__(self, n_frames: int, on_stage=None, on_window=None):
         super().__init__()
         from ..core.runtime.inference import FRAME_CHUNK
-        self.expected = 3 + 2 * max(1, math.ceil(n_frames / FRAME_CHUNK)) + WINDOW_WEIGHT * n_windows
+        self.expected = 3 + 2 * max(1, math.ceil(n_frames / FRAME_CHUNK))
         self.updates = 0
         self.stage = "reading"
         self.on_stage, self.on_window = on_stage, on_window
         self.cancelled = False
-
-    @classmethod
-    def for_job(cls, job, on_stage=None, on_window=None) -> "StageClock":
-        from ..core.runtime.speech_encoder import window_count
-        n_windows = window_count(job.samples) if job.model.face.cfg.front_end != "mfcc_ssc" else 0
-        return cls(len(job.frames), n_windows, on_stage, on_window)
 
     def _check(self) -> None:
         if self.cancelled:
@@ -91,6 +86,8 @@ class StageClock(dict):
 
     def window(self, done: int, total: int) -> None:
         self._check()
+        if done == 1:
+            self.expected += WINDOW_WEIGHT * total
         self.updates += WINDOW_WEIGHT
         self.stage = f"hearing {done}/{total}"
         if self.on_window is not None:
@@ -159,14 +156,15 @@ class VOICE2FACE_OT_generate_lipsync(bpy.types.Operator):
     def _run_sync(self, job, t0: float):
         from .lipsync import compute, key
         log(f"'{job.strip_name}': {len(job.samples) / 16000:.1f} s of audio read in {time.perf_counter() - t0:.2f} s")
-        last = [time.perf_counter()]
+        last = time.perf_counter()
 
         def heard(done: int, total: int) -> None:  # a long line: say how far, every few seconds
-            if total > 1 and (done == total or time.perf_counter() - last[0] > 2.0):
-                last[0] = time.perf_counter()
+            nonlocal last
+            if total > 1 and (done == total or time.perf_counter() - last > 2.0):
+                last = time.perf_counter()
                 log(f"  hearing: window {done} of {total}")
 
-        clock = StageClock.for_job(job, lambda stage, s: log(f"  {stage} done ({s:.2f} CPU s)"), heard)
+        clock = StageClock(len(job.frames), lambda stage, s: log(f"  {stage} done ({s:.2f} CPU s)"), heard)
         try:
             curves = compute(job, clock, clock.window)
         except errors() as err:
@@ -191,7 +189,7 @@ class VOICE2FACE_OT_generate_lipsync(bpy.types.Operator):
             return {"CANCELLED"}
         if len(job.samples) / 16000 < MODAL_MIN_SECONDS:
             return self._run_sync(job, self._t0)
-        self._worker = LineWorker(job, StageClock.for_job(job))
+        self._worker = LineWorker(job, StageClock(len(job.frames)))
         modal.start(self, context, 100, 0.1)
         self._show(context, 0.0, "reading")
         return {"RUNNING_MODAL"}

@@ -265,7 +265,7 @@ class VOICE2FACE_OT_generate_all(bpy.types.Operator):
     def _next(self) -> None:
         run = self._run
         i = len(run.done)
-        self._worker = LineWorker(run.jobs[i][0], StageClock.for_job(run.jobs[i][0])) if i < run.total else None
+        self._worker = LineWorker(run.jobs[i][0], StageClock(len(run.jobs[i][0].frames))) if i < run.total else None
 
     def modal(self, context, event):
         run = self._run

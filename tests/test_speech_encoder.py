@@ -64,7 +64,7 @@ def test_long_audio_is_its_pieces_encoded_alone_on_one_grid():
     lead = speech_encoder.lead_frames()
     assert frames.shape[0] == 2 * lead + len(x) // speech_encoder.HOP
     cut = speech_encoder.pieces(x)
-    assert heard == [(i + 1, len(cut)) for i in range(len(cut))] and speech_encoder.window_count(x) == len(cut) > 6
+    assert heard == [(i + 1, len(cut)) for i in range(len(cut))] and len(cut) > 6
     for k in (0, 3, len(cut) - 1):
         a, b = cut[k]
         alone = speech_encoder.encode(x[a:b])

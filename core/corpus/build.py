@@ -601,7 +601,8 @@ def build(out: Path, minutes: float, seed: int = 0, jobs: int = 2,
     real_speakers, real_entries = add_real_speech(out, real or {}, seed, augment_share)
     from .joined import add_joined  # it builds on this module's lines
     entries += real_entries
-    entries = sorted(entries + add_joined(out, entries, seed), key=lambda e: e["id"])
+    entries += add_joined(out, entries, seed)
+    entries.sort(key=lambda e: e["id"])
     return write_index(out, speakers + real_speakers, entries, seed, engines, augment_share)
 
 

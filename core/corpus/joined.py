@@ -52,17 +52,20 @@ def plan(entries: list[dict], seed: int, share: float = SHARE) -> list[list[dict
     return groups
 
 
+def joined_id(group: list[dict]) -> str:
+    return "join-" + "-".join(e["id"] for e in group)
+
+
 def write_joined(utt_dir: Path, group: list[dict]) -> dict:
     """Write one joined line (<id>.wav then <id>.npz, as `build.write_utterance` does); its index entry."""
-    uid = "join-" + "-".join(e["id"] for e in group)
+    uid = joined_id(group)
     rng = np.random.default_rng(zlib.crc32(uid.encode()))
-    pieces, segs, t = [], [], 0.0
-    with np.load(utt_dir / f"{group[0]['id']}.npz", allow_pickle=False) as z:
-        first = {k: z[k] for k in z.files}
-    texts = []
+    pieces, segs, texts, t = [], [], [], 0.0
     for k, e in enumerate(group):
         x, _ = sf.read(utt_dir / f"{e['id']}.wav", dtype="float32")
         with np.load(utt_dir / f"{e['id']}.npz", allow_pickle=False) as z:
+            if k == 0:
+                first = {name: z[name] for name in z.files}
             segs += [(float(a) + t, float(b) + t, str(p)) for a, b, p in zip(z["phones_start"], z["phones_end"], z["phones"])]
             texts.append(str(z["text"]))
         pieces.append(x)
@@ -74,9 +77,8 @@ def write_joined(utt_dir: Path, group: list[dict]) -> dict:
             t += n / SR
     audio = np.concatenate(pieces)
     n = n_frames_for(len(audio))
-    silver = str(first["quality"]) == "silver"
     face, tongue = perform(segs, n, Style(**json.loads(str(first["style"]))), frame_loudness(audio, n))
-    if silver:
+    if str(first["quality"]) == "silver":
         face, tongue = degrade_silver(face, rng), np.zeros_like(tongue)
     write_atomic(utt_dir / f"{uid}.wav", lambda f: sf.write(f, audio, SR, format="WAV", subtype="PCM_16"))
     arrays = {k: first[k] for k in ("speaker", "quality", "has_tongue", "style", "engine", "voice", "lang", "warp")}
@@ -101,7 +103,7 @@ def add_joined(out: Path, entries: list[dict], seed: int, share: float = SHARE) 
     utt_dir = out / "utt"
     made = []
     for group in plan(entries, seed, share):
-        uid = "join-" + "-".join(e["id"] for e in group)
+        uid = joined_id(group)
         wav = utt_dir / f"{uid}.wav"
         if wav.exists() and (utt_dir / f"{uid}.npz").exists():
             made.append(entry(group, uid, sf.info(wav).frames))

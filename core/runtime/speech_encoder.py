@@ -173,11 +173,6 @@ def pieces(samples: np.ndarray) -> list[tuple[int, int]]:
     return [(a * HOP, b * HOP if b < m else n) for a, b in zip(cuts, cuts[1:] + [m + 1])]
 
 
-def window_count(samples: np.ndarray) -> int:
-    """How many encoder windows `encode` runs for this audio (the progress a long line reports)."""
-    return len(pieces(samples))
-
-
 def _encode_piece(model, samples: np.ndarray) -> np.ndarray:
     """Encoder frames of one piece of audio in one window, LEAD_S of silence added before and after."""
     import ctranslate2
