@@ -124,3 +124,18 @@ def test_warm_up_loads_the_bundle_once_in_the_background(tmp_path):
     assert speech_encoder._load_encoder.cache_info().currsize >= 1
     loaded = [m for k, m in bundle._cache.items() if k[0] == str(folder.resolve())]
     assert len(loaded) == 1 and bundle.cached_bundle(folder) is loaded[0]
+
+
+def test_an_encoder_cut_below_its_last_layer_is_its_file_less_the_upper_layers():
+    import struct
+    spec = speech_encoder.ENCODERS["whisper-base"]
+    blob = speech_encoder.model_file(spec)
+    assert speech_encoder.keep_encoder_layers(blob, 6) == blob  # nothing to cut: the same bytes
+    cut = speech_encoder.keep_encoder_layers(blob, 3)
+    assert b"encoder/layer_2/" in cut and b"encoder/layer_3/" not in cut and b"decoder/layer_5/" in cut
+    assert struct.unpack_from("<I", cut, 0)[0] == 6 and len(cut) < len(blob)
+    with pytest.raises(RuntimeError, match="binary version"):
+        speech_encoder.keep_encoder_layers(struct.pack("<I", 5) + blob[4:], 3)
+    x = _speechlike(1.5)
+    lower, last = speech_encoder.encode(x, "whisper-base-l3"), speech_encoder.encode(x, "whisper-base")
+    assert lower.shape == last.shape and np.abs(lower - last).mean() > 0.1

@@ -178,14 +178,15 @@ def encoder_record(front_end: str) -> dict:
             packages[dist] = version(dist)
         except PackageNotFoundError:
             packages[dist] = "unknown"
-    return {"name": front_end, "packages": packages, "license": spec.license}
+    layers = {"layers": spec.layers} if spec.layers is not None else {}
+    return {"name": front_end, **layers, "packages": packages, "license": spec.license}
 
 
 def main(argv: list[str] | None = None) -> None:
     from ...weights_io.bundle import save_bundle
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path("data/train"), help="corpus and checkpoints go here")
-    ap.add_argument("--minutes", type=float, default=125.0, help="minutes of TTS speech in the corpus")
+    ap.add_argument("--minutes", type=float, default=200.0, help="minutes of TTS speech in the corpus")
     ap.add_argument("--real", type=corpus_builder.parse_real, default=DEFAULT_REAL,
                     help="real speech (silver) as SOURCE:MINUTES,... (queen: English, fillets: Dutch)")
     ap.add_argument("--out", type=Path, default=None, help="bundle folder to write (default WORK/bundle)")
