@@ -16,6 +16,7 @@ N_COMPONENTS = 8
 DEGREE = 3
 RIDGE = 1e-4
 RANK_TOL = 1e-3  # singular values below this share of the largest are noise
+FIT_ROWS = 65536  # frames summed at a time in `fit`
 
 
 def _monomials(n_vars: int, degree: int) -> list[tuple[int, ...]]:
@@ -49,17 +50,30 @@ class TongueMesh2Rig:
 
     @classmethod
     def fit(cls, offsets: np.ndarray, rig: np.ndarray, n_components: int = N_COMPONENTS) -> "TongueMesh2Rig":
-        """offsets (N, D) tongue mesh offsets, rig (N, P) tongue rig values of the same frames."""
-        offsets = offsets.astype(np.float64)
-        mean = offsets.mean(0)
-        _, s, vt = np.linalg.svd(offsets - mean, full_matrices=False)
+        """offsets (N, D) tongue mesh offsets, rig (N, P) tongue rig values of the same frames.
+
+        Solved from sums over FIT_ROWS rows at a time (the offsets' covariance for the principal
+        directions, the normal equations for the cubic), so a corpus' gold frames need no float64 copy
+        of the whole (N, D) array: an SVD of it went past 24 GB on the 2026-12-23 corpus."""
+        n = len(offsets)
+        chunks = [slice(a, min(n, a + FIT_ROWS)) for a in range(0, n, FIT_ROWS)]
+        mean = sum(offsets[c].astype(np.float64).sum(0) for c in chunks) / n
+        cov = sum((x := offsets[c].astype(np.float64) - mean).T @ x for c in chunks)
+        eig, vec = np.linalg.eigh(cov)
+        s = np.sqrt(np.maximum(eig[::-1], 0.0))  # the centred offsets' singular values, largest first
+        vt = vec[:, ::-1].T
         # only directions the data really spans: scaling a near-zero one to unit variance would
         # turn any noise along it (a cVAE's output always has some) into an extreme pose
         k = min(n_components, int((s > RANK_TOL * s[0]).sum()))
-        components = vt[:k] / (s[:k, None] / np.sqrt(len(offsets)) + 1e-12)
-        feats = _poly_features((offsets - mean) @ components.T, DEGREE)
-        gram = feats.T @ feats + RIDGE * len(feats) * np.eye(feats.shape[1])
-        coef = np.linalg.solve(gram, feats.T @ rig.astype(np.float64))
+        components = vt[:k] / (s[:k, None] / np.sqrt(n) + 1e-12)
+        n_terms = len(_monomials(k, DEGREE))
+        gram = RIDGE * n * np.eye(n_terms)
+        moment = np.zeros((n_terms, rig.shape[1]))
+        for c in chunks:
+            feats = _poly_features((offsets[c].astype(np.float64) - mean) @ components.T, DEGREE)
+            gram += feats.T @ feats
+            moment += feats.T @ rig[c].astype(np.float64)
+        coef = np.linalg.solve(gram, moment)
         # rounded to float32 now, as a bundle stores them, so a saved model computes what this one does
         return cls(*(np.float64(np.float32(a)) for a in (mean, components, coef, rig.min(0), rig.max(0))))
 

@@ -140,7 +140,8 @@ def train_networks(data: Corpus, work: Path, front_end: str, face_cfg: CVAETrain
 def assemble(data: Corpus, face: CVAE, tongue: CVAE, m2r: FaceMesh2Rig, summary: dict) -> Voice2FaceModel:
     """The model from the trained networks (rank 0 only): the tongue Mesh2Rig fit and the neutral preset."""
     tx, ty = gold_arrays(data.train, "tongue")
-    tongue_m2r = TongueMesh2Rig.fit(tx * data.tongue_scale, ty)
+    tx *= data.tongue_scale
+    tongue_m2r = TongueMesh2Rig.fit(tx, ty)
     model = Voice2FaceModel(face, tongue, m2r, tongue_m2r, data.stats, data.face_scale, data.tongue_scale,
                             template_head.fingerprint()).eval()
     pool = data.neutral_val or data.val
