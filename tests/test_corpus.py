@@ -296,18 +296,6 @@ def test_speakers_hold_out_a_neutral_speaker_per_engine():
 
 
 # ------------------------------------------------------------------ speaker variety
-def test_every_espeak_variant_speaks_in_training_and_the_held_out_speakers_stay():
-    speakers = corpus.make_speakers(0)
-    espeak_train = [s for s in speakers if s.engine == "espeak" and s.split == "train"]
-    heard = {s.voice.split("+")[1] for s in espeak_train if "+" in s.voice}
-    assert heard == set(espeak.VARIANTS)
-    for v, (voice, n) in enumerate(corpus.ESPEAK_VOICES):
-        mine = [s for s in speakers if s.engine == "espeak" and s.name.startswith(f"espeak_{voice.replace('-', '')}")
-                and s.name[len(voice.replace('-', '')) + 7:].isdigit()]
-        assert len(mine) == n + corpus.ESPEAK_EXTRA_SLOTS
-        assert mine[n - 1].split == "val" and all(s.split == "train" for s in mine[n:])
-
-
 def test_voice_warp_scales_spectrum_and_timings():
     t = np.arange(16000) / 16000
     tone = np.sin(2 * np.pi * 200 * t).astype(np.float32)

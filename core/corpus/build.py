@@ -64,7 +64,6 @@ VAL_SLOTS = (6, 7)  # per voice: held out (one neutral, one styled)
 # voices with 6 speakers also hold out slot 4 (styled); slot 0 is the voice's default setting
 ESPEAK_VOICES = (("en", 6), ("en-us", 6), ("de", 4), ("es", 4), ("fr", 4), ("nl", 4), ("it", 4), ("pt", 4),
                  *((voice, 3) for voice in espeak.PSEUDO_VOICES))
-ESPEAK_EXTRA_SLOTS = 3  # training speakers a voice beyond its own slots (`_espeak_speakers`)
 SILVER_SHARE = 0.1  # share of TTS training utterances degraded to the silver tier (real speech is the rest)
 AUGMENT_SHARE = 0.6  # share of utterances (train and val) with augmented recording conditions
 WARP_SHARE, WARP_RANGE = 0.5, (0.86, 1.16)  # share of utterances with a vocal-tract warp, and its factors
@@ -194,24 +193,15 @@ def _festival_speakers(seed: int) -> list[tuple[int, Speaker]]:
 
 
 def _espeak_speakers(seed: int) -> list[tuple[int, Speaker]]:
-    """espeak-ng's speakers: each voice's own slots (the last held out, see ESPEAK_VOICES), then
-    ESPEAK_EXTRA_SLOTS more training speakers a voice whose variants take turns through a shuffled
-    espeak.VARIANTS, so that every variant (a voice timbre: its formants, breathiness, the Klatt
-    synthesizer) is heard in training; the held-out speakers' slots and settings stay as they were."""
     out = []
-    turns = np.random.default_rng([seed, 7_999]).permutation(len(espeak.VARIANTS))
-    extra = 0
     for v, (voice, n) in enumerate(ESPEAK_VOICES):
         val = {n - 1} | ({n - 2} if n >= 6 else set())
-        neutral_slots = {0, n - 1, n} | ({2} if n >= 6 else set())
-        for k in range(n + ESPEAK_EXTRA_SLOTS):
+        neutral_slots = {0, n - 1} | ({2} if n >= 6 else set())
+        for k in range(n):
             rng = np.random.default_rng([seed, 7_000 + v, k])
             default = k == 0
             neutral = k in neutral_slots
             variant = espeak.VARIANTS[int(rng.integers(len(espeak.VARIANTS)))]
-            if k >= n:
-                variant = espeak.VARIANTS[turns[extra % len(turns)]]
-                extra += 1
             out.append((k, Speaker(
                 name=f"espeak_{voice.replace('-', '')}{k}",
                 voice=voice if default else f"{voice}+{variant}",

@@ -187,7 +187,7 @@ def main(argv: list[str] | None = None) -> None:
     from ...weights_io.bundle import save_bundle
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path("data/train"), help="corpus and checkpoints go here")
-    ap.add_argument("--minutes", type=float, default=200.0, help="minutes of TTS speech in the corpus")
+    ap.add_argument("--minutes", type=float, default=125.0, help="minutes of TTS speech in the corpus")
     ap.add_argument("--real", type=corpus_builder.parse_real, default=DEFAULT_REAL,
                     help="real speech (silver) as SOURCE:MINUTES,... (queen: English, fillets: Dutch)")
     ap.add_argument("--out", type=Path, default=None, help="bundle folder to write (default WORK/bundle)")
