@@ -3,7 +3,7 @@
     python bench/allphone_peer.py [--sets tts,real,queen] [--full] [--lw 2.0]
 
 Pocketsphinx's allphone search (its bundled en-us acoustic model, trained on far more speech than our
-corpus, with its phone n-gram: core/runtime/lip_seals' phone recognizer, on whose /p b m/ generation seals the lips)
+corpus, with its phone n-gram: core/runtime/lip_seals' phone search, which seals where heard words cannot be aligned)
 decodes each clip; the frames whose time falls inside a recognized P, B or M count as "closed", and the
 same frame-level P / R / F1 over speech frames and event share as bench/eval_lipsync.py's closure
 columns are printed: the recognizer alone, without the cVAE. A rule-based lip-sync tool built on

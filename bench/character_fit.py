@@ -10,7 +10,7 @@ bundled model and scores every head on the aligned phones with the inner-lip gap
 landmarks (signed, along the head's mouth-frame up axis; negative = the lips cross):
 
 - transcript typed: share of /p b m/ frames with |gap| <= 1 mm (vs the template head keyed by name);
-- default settings (phone recognizer seals): agreement of closed frames (gap <= 1 mm) with the
+- default settings (the model alone): agreement of closed frames (gap <= 1 mm) with the
   template head over speech frames;
 - worst crossing (mm), median gap on open vowels (mm), worst channel saturation (share of frames
   at the far end of a control's range).

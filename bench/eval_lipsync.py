@@ -1,7 +1,7 @@
 """Lip-sync numbers of a model bundle on the held-out sets (DESIGN.md "How we measure", paper 4.2.1).
 
     python bench/eval_lipsync.py [--bundle DIR] [--preset neutral] [--sets tts,real,queen] [--full] [--untrained]
-                                 [--lip-seals phones|english_words] [--transcripts] [--join S]
+                                 [--lip-seals english_words] [--transcripts] [--join S]
 
 By default the TTS set is its quick fifth (every sentence once, the five flite voices taking turns:
 about 4 min of audio, under 2 min on 2 cores); --full runs all 300 clips (every voice speaks every

@@ -1,7 +1,7 @@
 """Speed of the whole speech -> keys path, against a straightforward per-frame implementation.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/speed.py [--threads 1] [--baseline-lines 20] [--skip-hour]
-                                               [--lip-seals phones|english_words]
+                                               [--lip-seals english_words]
 
 Prints, for a 60 s line and for 200 lines of 2-6 s (espeak-ng speech, 48 kHz WAV files):
 CPU seconds (time.process_time, this process, all its threads) per audio second for each stage

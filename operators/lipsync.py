@@ -15,6 +15,7 @@ import numpy as np
 
 from ..core.runtime.files import article
 from ..core.runtime.lines import LINE_CHANNELS, line_curves
+from ..core.runtime.lip_seals import DEFAULT_LIP_SEALS
 from ..core.runtime.retime import curves_at_times
 from ..weights_io.bundle import BUNDLED, cached_bundle
 from ..weights_io.presets import choose_style
@@ -96,8 +97,8 @@ def gather(context, strip_name: str = "") -> LineJob:
     style = scene_style(settings, model)
     transcript = strip.voice2face_transcript.strip() or None
     frames, times = sound.strip_frames(strip, scene)
-    return LineJob(strip.name, plan, strip.mute, samples, model, style, settings.lip_seals.lower(), transcript,
-                   frames, times)
+    lip_seals = settings.lip_seals.lower() or DEFAULT_LIP_SEALS  # "": a .blend saved with a removed choice
+    return LineJob(strip.name, plan, strip.mute, samples, model, style, lip_seals, transcript, frames, times)
 
 
 def compute(job: LineJob, timings: dict | None = None, on_window=None) -> np.ndarray:

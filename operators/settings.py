@@ -137,14 +137,12 @@ class VOICE2FACE_PG_settings(bpy.types.PropertyGroup):
                                description="Mix of the two styles in latent space: 0 = Style, 1 = Blend With")
     intensity: FloatProperty(name="Intensity", default=1.0, min=0.0, max=2.0, subtype="FACTOR",
                              description="Scale of the generated motion around the rest pose (1 = as generated)")
-    lip_seals: EnumProperty(
+    lip_seals: EnumProperty(  # numbered: a .blend saved with the removed Phone Recognizer (1) must not read as English
         name="Lip Seals", default="NONE",
-        items=[("NONE", "Model Alone", "The model's own lips: it hears p, b and m in any language, fastest"),
-               ("PHONES", "Phone Recognizer", "Also seal the lips where pocketsphinx's US-English phone recognizer "
-                                              "hears p, b or m"),
+        items=[("NONE", "Model Alone", "The model's own lips: it hears p, b and m in any language, fastest", 0),
                ("ENGLISH_WORDS", "English", "Seal the lips on the p, b and m of the English words Whisper hears, "
                                             "and keep them apart on the words' other sounds: better closures on "
-                                            "English, several times the CPU time, wrong on other languages")],
+                                            "English, several times the CPU time, wrong on other languages", 2)],
         description="Which recognizer's p, b and m press the lips together")
     scene_presets: CollectionProperty(type=VOICE2FACE_PG_style_preset)
     active_preset: IntProperty(name="Active Preset", default=0)

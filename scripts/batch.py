@@ -57,7 +57,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                     "(default: the scene's head; the template head is added if there is none)")
     ap.add_argument("--preset", default="neutral", help="style preset for lines without one (default neutral)")
     ap.add_argument("--lip-seals", default=DEFAULT_LIP_SEALS, choices=LIP_SEALS,
-                    help="whose p, b, m seal the lips: a phone recognizer, any language (default), or the words of "
+                    help="whose p, b, m seal the lips: none (the model alone, any language; default), or the words "
                          "Whisper tiny.en hears, aligned (better closures on English, several times the CPU time)")
     ap.add_argument("--model", default="", help="model bundle folder (default: the bundled model)")
     ap.add_argument("--workers", type=int, default=1, help="processes on this machine (default 1)")

@@ -42,9 +42,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "demo")
     ap.add_argument("--fps", type=int, default=24, help="scene frame rate (the model runs at 30 and is retimed)")
     ap.add_argument("--presets", default="", help="two style presets to render side by side, e.g. neutral,smiling")
-    ap.add_argument("--lip-seals", default="", choices=("", "NONE", "PHONES", "ENGLISH_WORDS"),
-                    help="the sidebar's Lip Seals: NONE (Model Alone), PHONES (Phone Recognizer) or ENGLISH_WORDS "
-                         "(English); default: the add-on's default")
+    ap.add_argument("--lip-seals", default="", choices=("", "NONE", "ENGLISH_WORDS"),
+                    help="the sidebar's Lip Seals: NONE (Model Alone) or ENGLISH_WORDS (English); default: the "
+                         "add-on's default")
     ap.add_argument("--transcript", action="store_true",
                     help="type the sample line's text into the strip's Transcript field before generating")
     ap.add_argument("--gltf", type=Path, help="a glTF character (.glb/.gltf) to animate instead of the template head")

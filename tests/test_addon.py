@@ -112,8 +112,24 @@ def test_english_lip_seals_key_what_the_english_recognizer_seals(scene):
     model = cached_bundle()
     curves = model_generate(model, load_audio(SAMPLE), model.presets["neutral"], "english_words")
     assert np.abs(values - curves_at_times(curves.face, (frames - 1) / 30)).max() < 1e-4
-    phones = model_generate(model, load_audio(SAMPLE), model.presets["neutral"])
-    assert not np.array_equal(curves.seal, phones.seal)  # the choice did reach the seals
+    alone = model_generate(model, load_audio(SAMPLE), model.presets["neutral"])
+    assert not np.array_equal(curves.seal, alone.seal)  # the choice did reach the seals
+
+
+def test_a_scene_saved_with_the_removed_phone_recognizer_generates_with_the_model_alone(scene):
+    from voice2face.core.runtime.audio import load_audio
+    from voice2face.core.runtime.inference import generate as model_generate
+    from voice2face.core.runtime.retime import curves_at_times
+    from voice2face.weights_io.bundle import cached_bundle
+    scene.render.fps = 30
+    head = add_head()
+    add_strip(scene, SAMPLE, start=1)
+    scene.voice2face["lip_seals"] = 1  # what a .blend saved with "Phone Recognizer" holds
+    assert generate(head) == {"FINISHED"}
+    frames, values = face_rig_from_keys(head, scene.voice2face.rig)
+    model = cached_bundle()
+    alone = model_generate(model, load_audio(SAMPLE), model.presets["neutral"], "none")
+    assert np.abs(values - curves_at_times(alone.face, (frames - 1) / 30)).max() < 1e-4
 
 
 def test_a_strips_transcript_keys_what_its_aligned_seals_give(scene):

@@ -86,8 +86,8 @@ def test_generation_seals_the_recognized_frames_even_after_a_style_correction(ti
     from voice2face.weights_io.presets import StyleChoice
 
     samples = eval_sets.read_clip(eval_sets.PS_DATA / "something.raw")  # "do something": an M the recognizer hears
-    curves = generate(tiny_model, samples, lip_seals="phones")
-    assert np.array_equal(curves.seal, lip_seal.seal_weights(samples, len(curves.face), "phones"))
+    curves = generate(tiny_model, samples, lip_seals="english_words")
+    assert np.array_equal(curves.seal, lip_seal.seal_weights(samples, len(curves.face), "english_words"))
     sealed = curves.seal == 1
     assert sealed.any() and (metrics.lip_gap(curves.face)[sealed] < metrics.CLOSED_GAP_M).all()
     n = len(FACE_CHANNELS)
@@ -139,22 +139,24 @@ def test_words_the_aligner_cannot_place_are_sealed_by_the_phone_search(aligner_f
     phone_bilabials = [s for s in lip_seal.recognize(samples) if s[0] in lip_seal.BILABIAL_PHONES]
     assert phone_bilabials and lip_seal.recognize_words(samples) == phone_bilabials
     weights = lip_seal.seal_weights(samples, 60, "english_words")
-    assert np.array_equal(weights, lip_seal.seal_weights(samples, 60, "phones"))  # sealed as phones seal, none opened
+    inside = lip_seal.bilabial_frames(phone_bilabials, 60)
+    assert inside.any() and (weights[inside] == 1).all() and (weights >= 0).all()  # sealed on them, none opened
 
 
 def test_without_whisper_installed_english_seals_say_what_to_install(monkeypatch):
     monkeypatch.setitem(sys.modules, "faster_whisper", None)  # import faster_whisper now raises ImportError
     english_words._model.cache_clear()
     try:
-        with pytest.raises(english_words.RecognizerError, match="faster-whisper.*extension zip.*Any Language"):
+        with pytest.raises(english_words.RecognizerError, match="faster-whisper.*extension zip.*Model Alone"):
             lip_seal.seal_weights(np.zeros(16000, np.float32), 30, "english_words")
     finally:
         english_words._model.cache_clear()
 
 
-def test_an_unknown_recognizer_is_refused():
+@pytest.mark.parametrize("name", ["klingon", "phones"])  # phones: the removed phone-recognizer choice
+def test_an_unknown_recognizer_is_refused(name):
     with pytest.raises(ValueError, match="english_words"):
-        lip_seal.seal_weights(np.zeros(16000, np.float32), 30, "klingon")
+        lip_seal.seal_weights(np.zeros(16000, np.float32), 30, name)
 
 
 @needs_goforward

@@ -9,7 +9,7 @@ Curve file (`<out>/curves/<line id>.json`, one per line; see docs/curve_format.m
     {"format": "voice2face-curves", "version": 1, "line": "<line id>", "fps": 30,
      "frame_count": n, "channels": ["jawOpen", ...], "values": [[v_ch0, v_ch1, ...], ...],
      "audio": {"path": "<as given>", "seconds": s}, "model": "<bundle sha1>", "preset": "<name>",
-     "lip_seals": "none" | "phones" | "english_words", "transcript": "<the line's text, or empty>"}
+     "lip_seals": "none" | "english_words" ("phones" in older files), "transcript": "<the line's text, or empty>"}
 
 `values[t][c]` is channel `channels[c]` at time t / fps seconds from the start of the audio,
 rounded to 6 decimals (rig values are in [0, 1]; jawOpen 1 = the jaw bone at JAW_MAX_ANGLE).

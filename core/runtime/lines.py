@@ -22,7 +22,7 @@ def line_curves(model: Voice2FaceModel, samples: np.ndarray, style: StyleChoice,
                 on_window: OnWindow | None = None) -> np.ndarray:
     """16 kHz mono speech -> (n_frames, len(LINE_CHANNELS)) rig values at FPS, frame t at t / FPS s.
 
-    `lip_seals` ("phones" or "english_words") and `transcript` choose whose /p b m/ seal the lips
+    `lip_seals` ("none" or "english_words") and `transcript` choose whose /p b m/ seal the lips
     (`lip_seals.seal_weights`); `timings`, if given, accumulates CPU seconds per stage; `on_window` hears
     each speech-encoder window (`inference.rig_curves`)."""
     curves = rig_curves(model, samples, style.z, timings=timings, lip_seals=lip_seals, transcript=transcript,

@@ -1,27 +1,26 @@
 """Lip seals where a recognizer hears /p b m/: the lips meet on those frames, whatever the cVAE made.
 
-Why: pocketsphinx's phone recognizer (allphone search with its bundled US-English acoustic model and
-phone n-gram, trained on far more speech than our corpus) finds /p b m/ frames better than the
-bundled cVAE's lips (closure F1 0.771 against 0.699 on held-out TTS, 0.650 against 0.595 on real
-English), and sealing the cVAE's curves on the frames it marks beats the cVAE on every set (README
-"Measured"). A seal puts the lips where they meet for the frame's own jaw: mouthClose cancels the jaw's
-opening (`template_head.seal_to_mouth_close`), mouthPress closes what is left of the lips' rest gap (as
-the ground truth's /p b m/ press), a jaw opened wider than mouthClose can cancel comes up to that, and
-the channels that part the lips (lower lip down, upper lip up, funnel) are taken out. Smile, stretch
-and the rest stay the cVAE's. The frame either side gets half a seal so the lips do not snap shut.
+Why: the model alone (the default) hears /p b m/ in any language, but on real English speech a known
+or heard text places them better (README "Figures"). A seal puts the lips where they meet for the
+frame's own jaw: mouthClose cancels the jaw's opening (`template_head.seal_to_mouth_close`), mouthPress
+closes what is left of the lips' rest gap (as the ground truth's /p b m/ press), a jaw opened wider than
+mouthClose can cancel comes up to that, and the channels that part the lips (lower lip down, upper lip up,
+funnel) are taken out. Smile, stretch and the rest stay the cVAE's. The frame either side gets half a
+seal so the lips do not snap shut.
 
-Two Lip Seals choices (`LIP_SEALS`): "phones", the phone search above, for any language; and "english_words"
-for English dialogue: the words Whisper tiny.en hears (`english_words.py`), force-aligned for their phones
-by pocketsphinx and then sealed as a transcript is (below). On English it seals more /p b m/ at the right
-time and fewer elsewhere, but it costs several times the phone search's CPU time, and on speech in other
-languages it hears English words that are not there (README "Measured"), so it is the user's choice, not
-the default.
+One Lip Seals choice beside the model alone (`LIP_SEALS`): "english_words" for English dialogue, the
+words Whisper tiny.en hears (`whisper_words.py`), force-aligned for their phones by pocketsphinx and then
+sealed as a transcript is (below). It costs several times the model's CPU time, and on speech in other
+languages it hears English words that are not there, so it is the user's choice, not the default.
+pocketsphinx's US-English phone search (`recognize`) seals only what the aligner cannot place; as a
+choice of its own ("phones") it lowered every development set of the Whisper-encoder model, and was
+removed (docs/experiments.md, 2026-12-23).
 
-A transcript (the line's English text, as game dialogue has; `core/transcript.py`) replaces both: its words
+A transcript (the line's English text, as game dialogue has; `transcript.py`) replaces the choice: its words
 are force-aligned, the lips are sealed on their P, B and M, and kept from meeting on the frames aligned to
 the other speech phones more than OPEN_MARGIN frames from a seal (the cVAE's own closures there are false
 ones). From recognized phones that opening lowered every language of the development set; from a known
-text it raised it (README "Measured").
+text it raised it (docs/experiments.md).
 bpy-free.
 """
 from __future__ import annotations
@@ -53,7 +52,7 @@ OPEN_MARGIN = 1        # frames next to a seal that a transcript's other phones 
 PARTING = [FACE_CHANNELS.index(c) for c in ("mouthLowerDownLeft", "mouthLowerDownRight", "mouthUpperUpLeft",
                                             "mouthUpperUpRight", "mouthFunnel")]  # they open the lips whatever the jaw
 
-LIP_SEALS = ("none", "phones", "english_words")  # the Lip Seals choice: UI, CLI, curve files, ledger
+LIP_SEALS = ("none", "english_words")  # the Lip Seals choice: UI, CLI, curve files, ledger
 DEFAULT_LIP_SEALS = "none"  # the model alone: the seals add nothing measurable to this bundle (README "Figures")
 Segment = tuple[str, int, int]  # phone, first and last recognizer frame (inclusive)
 _LOCK = threading.Lock()        # the cached decoder, used by one caller at a time
@@ -94,8 +93,8 @@ def recognize(samples: np.ndarray, language_weight: float = LANGUAGE_WEIGHT) -> 
 def recognize_words(samples: np.ndarray) -> list[Segment]:
     """The phones of the English words Whisper hears in 16 kHz mono speech (`english_words`), force-aligned,
     as (phone, first frame, last frame) at 100 fps; pauses PAU (SIL). Long audio goes in PIECE_S pieces; a
-    piece whose words the aligner cannot place gets the phone search's P, B and M instead, so it is sealed as
-    "phones" seals it and none of it is opened."""
+    piece whose words the aligner cannot place gets the phone search's P, B and M instead: sealed on those,
+    none of it opened."""
     piece = int(PIECE_S * SAMPLE_RATE)
     out: list[Segment] = []
     for lo in range(0, max(len(samples), 1), piece):
@@ -153,7 +152,7 @@ def seal_weights(samples: np.ndarray, n_frames: int, lip_seals: str = DEFAULT_LI
     elif lip_seals == "none":  # the model alone
         return np.zeros(n_frames, np.float32)
     else:
-        segments = recognize(samples) if lip_seals == "phones" else recognize_words(samples)
+        segments = recognize_words(samples)
     inside = bilabial_frames(segments, n_frames)
     weights = inside.astype(np.float32)
     edges = np.maximum(np.r_[weights[1:], 0.0], np.r_[0.0, weights[:-1]]) * EDGE_SEAL
