@@ -157,10 +157,9 @@ def seal_weights(samples: np.ndarray, n_frames: int, lip_seals: str = DEFAULT_LI
     weights = inside.astype(np.float32)
     edges = np.maximum(np.r_[weights[1:], 0.0], np.r_[0.0, weights[:-1]]) * EDGE_SEAL
     weights = np.maximum(weights, edges)
-    if transcript or lip_seals == "english_words":
-        near = np.convolve(inside, np.ones(2 * OPEN_MARGIN + 1), "same") > 0
-        other_speech = _frames_inside(segments, n_frames, lambda p: p not in BILABIAL_PHONES and not is_silence(p))
-        weights[other_speech & ~near] = -1.0
+    near = np.convolve(inside, np.ones(2 * OPEN_MARGIN + 1), "same") > 0
+    other_speech = _frames_inside(segments, n_frames, lambda p: p not in BILABIAL_PHONES and not is_silence(p))
+    weights[other_speech & ~near] = -1.0
     return weights.astype(np.float32)
 
 
