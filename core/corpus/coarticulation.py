@@ -29,10 +29,8 @@ RIGHT = [i for i, c in enumerate(FACE_CHANNELS) if c.endswith("Right")]
 CORE_SPEECH = 0.5  # share of a phone's duration over which its dominance is flat
 CUTOFF_S = 0.18  # dominance reaches exactly 0 this far from a phone's core: pauses can rest
 REST_DOMINANCE = 1e-4  # the rest pose's weak, ever-present pull (keeps the blend defined)
-HOLD_RAMP_S = 0.045  # ramp in/out of a lip constraint (/f v/)
-SEAL_RAMP_S = 0.02  # the same for a /p b m/ seal. At 45 ms the ground truth closed a frame outside the
-#                    segment about every other edge (closure precision 0.84 on held-out TTS, 0.91 at 20 ms),
-#                    and the models learned those long closures (docs/experiments.md, 2026-12-23)
+HOLD_RAMP_S = 0.045  # ramp in/out of a lip constraint. 25 ms made the ground truth's closures more precise
+#                     but not the model's (held-out TTS closure F1 0.680 against 0.699, one seed)
 LOUD_GAIN = 0.25  # max relative change of jaw/articulation with loudness
 LOUD_DB_SPAN = 10.0  # dB from the speech median that gives the full LOUD_GAIN
 
@@ -141,14 +139,14 @@ def _blend(shape: np.ndarray, strength: np.ndarray, targets: np.ndarray) -> np.n
     return (w * targets[None]).sum(1) / (w.sum(1) + REST_DOMINANCE)
 
 
-def _hold_window(t: np.ndarray, start: float, end: float, lead: float, ramp_s: float) -> np.ndarray:
+def _hold_window(t: np.ndarray, start: float, end: float, lead: float) -> np.ndarray:
     """1 while a lip constraint holds (the phone shifted by lead, always including the frame nearest
-    its centre), with cosine ramps of `ramp_s` either side."""
+    its centre), with cosine ramps of HOLD_RAMP_S either side."""
     nearest = np.round((start + end) / 2 * FPS) / FPS
     lo = min(start - lead, nearest)
     hi = max(end - lead, nearest)
     d = np.maximum(np.maximum(lo - t, t - hi), 0.0)
-    return 0.5 * (1 + np.cos(np.pi * np.minimum(d / ramp_s, 1.0)))
+    return 0.5 * (1 + np.cos(np.pi * np.minimum(d / HOLD_RAMP_S, 1.0)))
 
 
 def _loudness_gain(loudness_db: np.ndarray, speaking: np.ndarray) -> np.ndarray:
@@ -197,9 +195,8 @@ def perform(
     # bilabials last: a seal wins over a neighbouring /f v/ (as in "up from")
     constrained = sorted(((p in BILABIALS, s, e, sp, target)
                           for (s, e, p), sp, target in zip(segs, specs, face_t) if sp.keys), key=lambda c: c[0])
-    for seal, s, e, sp, target in constrained:
-        # acoustically, the closure is the segment: no lead
-        w = _hold_window(t, s, e, 0.0, SEAL_RAMP_S if seal else HOLD_RAMP_S)[:, None]
+    for _, s, e, sp, target in constrained:
+        w = _hold_window(t, s, e, 0.0)[:, None]  # acoustically, the closure is the segment: no lead
         k = [_CI[c] for c in sp.keys]
         face[:, k] = (1 - w) * face[:, k] + w * target[k]
     face[:, CLOSE] = seal_to_mouth_close(face[:, CLOSE], face[:, JAW])
