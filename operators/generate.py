@@ -42,9 +42,16 @@ def log(msg: str) -> None:
 
 def start_loading(context) -> None:
     """Before a click's own work imports torch: the speech encoder starts loading on another thread
-    (a no-op once the panel has started it)."""
+    (a no-op once the panel has started it). The operator calls `finish_loading` before it ends."""
     from ..weights_io.warm_up import warm_up
     warm_up(context.scene.voice2face.bundle_dir)
+
+
+def finish_loading() -> None:
+    """Wait for the threads `start_loading` started: Blender crashes on Python threads that outlive
+    the operator that started them (`warm_up.wait`)."""
+    from ..weights_io.warm_up import wait
+    wait()
 
 
 class LineCancelled(Exception):
@@ -115,6 +122,8 @@ class LineWorker:
             self.curves = compute(self.job, self.clock, self.clock.window)
         except BaseException as err:  # handed to the UI thread, which reports it
             self.error = err
+        finally:
+            finish_loading()  # the modal operator ends after this thread, this thread after the loading
 
     def cancel(self) -> None:
         """Stop at the next window or stage; the line's result, if it is already in, is dropped."""
@@ -145,13 +154,16 @@ class VOICE2FACE_OT_generate_lipsync(bpy.types.Operator):
     def execute(self, context):
         t0 = time.perf_counter()
         start_loading(context)
-        from .lipsync import gather
         try:
-            job = gather(context, self.strip)
-        except errors() as err:
-            self.report({"ERROR"}, str(err))
-            return {"CANCELLED"}
-        return self._run_sync(job, t0)
+            from .lipsync import gather
+            try:
+                job = gather(context, self.strip)
+            except errors() as err:
+                self.report({"ERROR"}, str(err))
+                return {"CANCELLED"}
+            return self._run_sync(job, t0)
+        finally:
+            finish_loading()
 
     def _run_sync(self, job, t0: float):
         from .lipsync import compute, key
@@ -185,10 +197,14 @@ class VOICE2FACE_OT_generate_lipsync(bpy.types.Operator):
         try:
             job = gather(context, self.strip)
         except errors() as err:
+            finish_loading()
             self.report({"ERROR"}, str(err))
             return {"CANCELLED"}
         if len(job.samples) / 16000 < MODAL_MIN_SECONDS:
-            return self._run_sync(job, self._t0)
+            try:
+                return self._run_sync(job, self._t0)
+            finally:
+                finish_loading()
         self._worker = LineWorker(job, StageClock(len(job.frames)))
         modal.start(self, context, 100, 0.1)
         self._show(context, 0.0, "reading")

@@ -25,7 +25,7 @@ import bpy
 import numpy as np
 
 from . import modal
-from .generate import LineWorker, StageClock, errors, log, start_loading
+from .generate import LineWorker, StageClock, errors, finish_loading, log, start_loading
 
 SOURCE_PROP = "voice2face_source"  # on a line's Action: what it was generated from (for Skip Done)
 NLA_TRACK = "Voice2Face"
@@ -231,6 +231,7 @@ class VOICE2FACE_OT_generate_all(bpy.types.Operator):
         try:
             self._run = Run(context)
         except errors() as err:
+            finish_loading()
             self.report({"ERROR"}, str(err))
             return False
         log(f"Generate All: {self._run.total} line(s) to generate, {len(self._run.kept)} kept")
@@ -239,6 +240,12 @@ class VOICE2FACE_OT_generate_all(bpy.types.Operator):
     def execute(self, context):
         if not self._start(context):
             return {"CANCELLED"}
+        try:
+            return self._run_sync()
+        finally:
+            finish_loading()
+
+    def _run_sync(self):
         from .lipsync import compute
         run = self._run
         for i, (job, key) in enumerate(run.jobs):
@@ -303,6 +310,7 @@ class VOICE2FACE_OT_generate_all(bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def _end_modal(self, context) -> None:
+        finish_loading()  # with no line to generate, no worker waited for it
         modal.end(self, context)
         gen = context.scene.voice2face.generation
         gen.progress, gen.status = -1.0, ""

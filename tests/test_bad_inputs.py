@@ -16,6 +16,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -210,6 +211,8 @@ def refused(target, words, **kw):
     before = snapshot()
     with pytest.raises(RuntimeError) as err:
         generate(target, **kw)
+    # Blender crashes on Python threads that outlive the operator that started them
+    assert not [t for t in threading.enumerate() if t.name == "voice2face-warm-up" and t.is_alive()]
     msg = str(err.value)
     assert "Traceback" not in msg
     for w in words:

@@ -119,8 +119,8 @@ def test_warm_up_loads_the_bundle_once_in_the_background(tmp_path):
     warm_up.warm_up(str(folder))  # a second draw of the panel starts nothing
     threads = [t for t in threading.enumerate() if t.name == "voice2face-warm-up"]
     assert len(threads) == 2  # the bundle, and beside it the encoder its manifest names
-    for t in threads:
-        t.join(60)
+    warm_up.wait()
+    assert not any(t.is_alive() for t in threads)
     assert speech_encoder._load_encoder.cache_info().currsize >= 1
     loaded = [m for k, m in bundle._cache.items() if k[0] == str(folder.resolve())]
     assert len(loaded) == 1 and bundle.cached_bundle(folder) is loaded[0]

@@ -5,7 +5,8 @@ and its first window, one after the other (`bench/first_result.py`). The sidebar
 it is first drawn, so a click finds everything loaded or waits only for what is left (`cached_bundle` and
 `load_encoder` hold locks, so nothing loads twice); Generate starts it too, so that on a click made the
 moment Blender opens the encoder (which needs no torch) loads on the second core while the click imports
-torch. Not imported by anything heavy: the panel imports this module on every draw.
+torch, and waits for it (`wait`) before it ends. Not imported by anything heavy: the panel imports this
+module on every draw.
 """
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from pathlib import Path
 from . import BUNDLED, MANIFEST
 
 _started: set[str] = set()
+_running: list[threading.Thread] = []
 _lock = threading.Lock()
 
 
@@ -26,8 +28,24 @@ def warm_up(folder: str = "") -> None:
         if folder in _started:
             return
         _started.add(folder)
-    for target in (_load_encoder, _load_bundle):
-        threading.Thread(target=target, args=(folder,), name="voice2face-warm-up", daemon=True).start()
+        for target in (_load_encoder, _load_bundle):
+            thread = threading.Thread(target=target, args=(folder,), name="voice2face-warm-up", daemon=True)
+            _running.append(thread)
+            thread.start()
+
+
+def wait() -> None:
+    """Return once every warm-up thread started so far has ended.
+
+    Why: Blender supports Python threads only where they end before the operator or script that started
+    them returns (its API docs, "Troubleshooting Errors & Crashes"). A warm-up still loading the encoder
+    after a refused click crashed the next operator of the test suite (a segmentation fault), so every
+    operator that starts one waits for it before it ends; a click needs what it loads anyway."""
+    with _lock:
+        threads = list(_running)
+        _running.clear()
+    for thread in threads:
+        thread.join()
 
 
 def _load_encoder(folder: str) -> None:
