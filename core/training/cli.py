@@ -59,9 +59,8 @@ FACE_STEPS = 10000  # the bundled model's: 37 min at 4.3-5 steps/s on one core, 
 LIP_WEIGHT = 3.0  # the face cVAE's lip-gap distance against its mesh NLL. Whole runs, held-out TTS / real
 #                   English / queen closure F1: 1.5 gave 0.702 / 0.560 / 0.271, 3 0.699 / 0.595 / 0.328,
 #                   5 0.709 / 0.548 / 0.348 (one seed each; weight 3 with seed 1 gave 0.646 / 0.596 / 0.317)
-GOLD_SHARE = 0.75  # of the face cVAE's batch frames: silver (its closures lagged and undershot) is 60% of
-#                    the corpus, and as it was, the gold closures came out as a slit; 0.45 was worse than 0.6
-#                    on every set (docs/experiments.md, 2026-12-23)
+GOLD_SHARE = 0.6  # of the face cVAE's batch frames: silver (its closures lagged and undershot) is 60% of
+#                   the corpus, and as it was, the gold closures came out as a slit
 
 
 def log(msg: str) -> None:
