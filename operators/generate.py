@@ -154,16 +154,18 @@ class VOICE2FACE_OT_generate_lipsync(bpy.types.Operator):
     def execute(self, context):
         t0 = time.perf_counter()
         start_loading(context)
+        job = self._gather(context)
+        return {"CANCELLED"} if job is None else self._run_sync(job, t0)
+
+    def _gather(self, context):
+        """The line's job, or None when it is refused (reported; the loading waited for)."""
+        from .lipsync import gather
         try:
-            from .lipsync import gather
-            try:
-                job = gather(context, self.strip)
-            except errors() as err:
-                self.report({"ERROR"}, str(err))
-                return {"CANCELLED"}
-            return self._run_sync(job, t0)
-        finally:
+            return gather(context, self.strip)
+        except errors() as err:
             finish_loading()
+            self.report({"ERROR"}, str(err))
+            return None
 
     def _run_sync(self, job, t0: float):
         from .lipsync import compute, key
@@ -182,6 +184,8 @@ class VOICE2FACE_OT_generate_lipsync(bpy.types.Operator):
         except errors() as err:
             self.report({"ERROR"}, str(err))
             return {"CANCELLED"}
+        finally:
+            finish_loading()
         result = key(job, curves, time.perf_counter() - t0)
         log(f"  CPU s per stage: {clock.split()}")
         self._report(result)
@@ -193,18 +197,11 @@ class VOICE2FACE_OT_generate_lipsync(bpy.types.Operator):
             return self.execute(context)
         self._t0 = time.perf_counter()
         start_loading(context)
-        from .lipsync import gather
-        try:
-            job = gather(context, self.strip)
-        except errors() as err:
-            finish_loading()
-            self.report({"ERROR"}, str(err))
+        job = self._gather(context)
+        if job is None:
             return {"CANCELLED"}
         if len(job.samples) / 16000 < MODAL_MIN_SECONDS:
-            try:
-                return self._run_sync(job, self._t0)
-            finally:
-                finish_loading()
+            return self._run_sync(job, self._t0)
         self._worker = LineWorker(job, StageClock(len(job.frames)))
         modal.start(self, context, 100, 0.1)
         self._show(context, 0.0, "reading")

@@ -64,7 +64,8 @@ def drive(op_cls, head, props, events, wait_for_worker=False):
         def __getattr__(self, name):
             return getattr(bpy.context, name)
 
-    names = [n for n in ("invoke", "modal", "execute", "_run_sync", "_report", "_show", "_end_modal", "_start", "_next")
+    names = [n for n in ("invoke", "modal", "execute", "_run_sync", "_report", "_show", "_end_modal", "_start", "_next",
+                          "_gather")
              if hasattr(op_cls, n)]
     Driver = type("Driver", (), {n: getattr(op_cls, n) for n in names})
     op = Driver()
