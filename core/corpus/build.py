@@ -1,7 +1,7 @@
 """The procedural performance corpus: speech with phone timings -> rig curves.
 
     python -m voice2face.core.corpus.build --out DIR --minutes M [--engines festival,espeak]
-                                     [--real queen:80,fillets:45] [--augment-share 0.6] [--seed S] [--jobs 2]
+                                     [--real queen:200,fillets:45] [--augment-share 0.6] [--seed S] [--jobs 2]
 
 TTS engines (gold; flite is never used: its voices are the held-out test set):
 - festival: kal_diphone, ked_diphone (pitch via int_lr_params, rate via Duration_Stretch), the
