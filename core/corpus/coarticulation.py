@@ -30,7 +30,8 @@ CORE_SPEECH = 0.5  # share of a phone's duration over which its dominance is fla
 CUTOFF_S = 0.18  # dominance reaches exactly 0 this far from a phone's core: pauses can rest
 REST_DOMINANCE = 1e-4  # the rest pose's weak, ever-present pull (keeps the blend defined)
 HOLD_RAMP_S = 0.045  # ramp in/out of a lip constraint. 25 ms made the ground truth's closures more precise
-#                     but not the model's (held-out TTS closure F1 0.680 against 0.699, one seed)
+#                     but not the model's (held-out TTS closure F1 0.680 against 0.699, one seed); 20 ms for
+#                     /p b m/ alone left F1 level and closed fewer of them (docs/experiments.md, 2026-12-23)
 LOUD_GAIN = 0.25  # max relative change of jaw/articulation with loudness
 LOUD_DB_SPAN = 10.0  # dB from the speech median that gives the full LOUD_GAIN
 
