@@ -1,7 +1,7 @@
 """The procedural performance corpus: speech with phone timings -> rig curves.
 
     python -m voice2face.core.corpus.build --out DIR --minutes M [--engines festival,espeak]
-                                     [--real queen:80,fillets:45] [--augment-share 0.6] [--seed S] [--jobs 2]
+                                     [--real queen:200,fillets:45] [--augment-share 0.6] [--seed S] [--jobs 2]
 
 TTS engines (gold; flite is never used: its voices are the held-out test set):
 - festival: kal_diphone, ked_diphone (pitch via int_lr_params, rate via Duration_Stretch), the
@@ -11,7 +11,7 @@ TTS engines (gold; flite is never used: its voices are the held-out test set):
 - espeak: espeak-ng through libespeak-ng's C API (core/espeak.py) in English, German, Spanish,
   French, Dutch, Italian and Portuguese with voice variants, rate, pitch and pitch range; exact
   phone starts from its phoneme events, stop closures moved onto the stops, padded with silence.
-Real speech (`--real`, always silver: automatic labels, mesh only, degraded): core/queen.py
+Real speech (`--real`, always silver: automatic labels, mesh only, not degraded): core/queen.py
 (acted English, subtitles force-aligned) and core/fillets.py (acted Dutch, DTW to espeak).
 
 English sentences come from a small vocabulary rich in lip and tongue consonants, other languages
@@ -454,7 +454,7 @@ def write_utterance(utt_dir: Path, job: Job, audio: np.ndarray, segs: list[Segme
     face, tongue = perform(segs, n, style, frame_loudness(audio, n))  # the clean delivery
     rng = np.random.default_rng(zlib.crc32(job.uid.encode()))
     if job.silver:
-        face, tongue = degrade_silver(face, rng), np.zeros_like(tongue)
+        face, tongue = degrade_silver(face, rng) if solver_like(sp.engine) else face, np.zeros_like(tongue)
     params: dict = {}
     if job.augment:
         audio, params = aug.augment(audio, SR, [zlib.crc32(job.uid.encode()), 2])
@@ -612,6 +612,14 @@ REAL_VAL_SHARE = 0.15  # share of real speakers held out whole
 REAL_NEUTRAL_SHARE = 0.3  # share of real lines performed in the neutral style
 
 
+def solver_like(engine: str) -> bool:
+    """Whether silver lines of `engine` get the video solver's degradation: TTS silver stands in for
+    video-solved capture; real speech is silver for its automatic labels (mesh only, no rig, no tongue),
+    and a video solver's lag and undershoot on top of them would teach the model to close the lips late
+    and short exactly on the speech that sounds real."""
+    return engine not in REAL_SOURCES
+
+
 def real_speaker_held_out(source: str, voice: str, seed: int) -> bool:
     """Whether the corpus of `seed` holds real voice `voice` of `source` out whole (split "val"): a pure
     function of the names, so evaluation sets can pick the same voices without building a corpus."""
@@ -626,7 +634,7 @@ def real_speaker(source: str, clip: RealClip, seed: int) -> Speaker:
 
 
 def real_job(clip: RealClip, speaker: Speaker, augment_share: float) -> Job:
-    """A real line as a corpus job: always silver (automatic labels, mesh only, degraded); its style
+    """A real line as a corpus job: always silver (automatic labels, mesh only); its style
     is drawn per line like a styled TTS speaker's, or neutral for a share of lines."""
     rng = np.random.default_rng(zlib.crc32(("real" + clip.uid).encode()))
     neutral = rng.random() < REAL_NEUTRAL_SHARE

@@ -53,7 +53,8 @@ from .train import (
 )
 
 PRESET_CLIP_FRAMES = 20  # paper 3.1.2: short validation clips of ca. 20 frames
-DEFAULT_REAL = {"queen": 80.0, "fillets": 45.0}  # minutes of real speech (silver) per source
+DEFAULT_REAL = {"queen": 200.0, "fillets": 45.0}  # minutes of real speech (silver) per source (queen: all
+#                                                   its training characters hold, 173 min)
 FACE_STEPS = 10000  # the bundled model's: 37 min at 4.3-5 steps/s on one core, sharing the machine with a
 #                    second training. 20,000 steps did no better
 LIP_WEIGHT = 3.0  # the face cVAE's lip-gap distance against its mesh NLL. Whole runs, held-out TTS / real
