@@ -57,6 +57,8 @@ DEFAULT_REAL = {"queen": 200.0, "fillets": 45.0}  # minutes of real speech (silv
 #                                                   its training characters hold, 173 min)
 FACE_STEPS = 10000  # the bundled model's: 37 min at 4.3-5 steps/s on one core, sharing the machine with a
 #                    second training. 20,000 steps did no better
+FACE_CHUNKS = 12  # chunks of 16 frames per face cVAE step (8 for the tongue): 10,000 steps of 8 drew
+#                  1.3M frames from a corpus of 0.8M: more speech per step, not more steps
 LIP_WEIGHT = 3.0  # the face cVAE's lip-gap distance against its mesh NLL. Whole runs, held-out TTS / real
 #                   English / queen closure F1: 1.5 gave 0.702 / 0.560 / 0.271, 3 0.699 / 0.595 / 0.328,
 #                   5 0.709 / 0.548 / 0.348 (one seed each; weight 3 with seed 1 gave 0.646 / 0.596 / 0.317)
@@ -224,7 +226,7 @@ def main(argv: list[str] | None = None) -> None:
     index = json.loads((corpus_dir / "index.json").read_text())
     data = load_corpus(corpus_dir, cvae_config(args.front_end, 1))
     log(f"loaded {len(data.train)} training and {len(data.val)} held-out utterances")
-    face_cfg = CVAETrainConfig(steps=args.face_steps, seed=args.seed, lip_weight=args.lip_weight,
+    face_cfg = CVAETrainConfig(steps=args.face_steps, chunks=FACE_CHUNKS, seed=args.seed, lip_weight=args.lip_weight,
                                kl_weight=args.kl_weight, gold_share=batch_gold_share(args.gold_share, data.train))
     tongue_cfg = CVAETrainConfig(steps=args.tongue_steps, seed=args.seed)
     m2r_cfg = Mesh2RigTrainConfig(steps=args.m2r_steps, sigma=args.sigma, seed=args.seed)
