@@ -454,7 +454,7 @@ def write_utterance(utt_dir: Path, job: Job, audio: np.ndarray, segs: list[Segme
     face, tongue = perform(segs, n, style, frame_loudness(audio, n))  # the clean delivery
     rng = np.random.default_rng(zlib.crc32(job.uid.encode()))
     if job.silver:
-        face, tongue = degrade_silver(face, rng) if solver_like(sp.engine) else face, np.zeros_like(tongue)
+        face, tongue = as_silver(face, tongue, sp.engine, rng)
     params: dict = {}
     if job.augment:
         audio, params = aug.augment(audio, SR, [zlib.crc32(job.uid.encode()), 2])
@@ -612,12 +612,13 @@ REAL_VAL_SHARE = 0.15  # share of real speakers held out whole
 REAL_NEUTRAL_SHARE = 0.3  # share of real lines performed in the neutral style
 
 
-def solver_like(engine: str) -> bool:
-    """Whether silver lines of `engine` get the video solver's degradation: TTS silver stands in for
-    video-solved capture; real speech is silver for its automatic labels (mesh only, no rig, no tongue),
-    and a video solver's lag and undershoot on top of them would teach the model to close the lips late
-    and short exactly on the speech that sounds real."""
-    return engine not in REAL_SOURCES
+def as_silver(face: np.ndarray, tongue: np.ndarray, engine: str, rng: np.random.Generator
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """A silver line's curves: no tongue, and for TTS the video solver's degradation. TTS silver stands
+    in for video-solved capture; real speech is silver for its automatic labels (mesh only), and a
+    solver's lag and undershoot on top of them would teach the model to close the lips late and short
+    exactly on the speech that sounds real."""
+    return (face if engine in REAL_SOURCES else degrade_silver(face, rng)), np.zeros_like(tongue)
 
 
 def real_speaker_held_out(source: str, voice: str, seed: int) -> bool:

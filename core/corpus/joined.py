@@ -5,9 +5,10 @@ moves in the pauses of real dialogue (rest 0.93 on held-out TTS lines with a 0.7
 speech encoder hears a line better with speech around it than with silence (docs/experiments.md,
 2026-12-23). A joined line is 2-3 lines of one training speaker, each as the corpus wrote it (voice warp
 and recording conditions included), separated by pauses of faint noise, performed anew from the joined
-phones in the first line's style so the face rests in the pause; silver lines are degraded as their
-source's are. Held-out speakers are never joined: the validation split, and the sets drawn from it, stay as they
-were. Deterministic in the seed; resumes like the rest of the corpus (written files are skipped).
+phones in the first line's style so the face rests in the pause; silver lines become silver as their
+source's do (`build.as_silver`). Held-out speakers are never joined: the validation split, and the sets
+drawn from it, stay as they were. Deterministic in the seed; resumes like the rest of the corpus
+(written files are skipped).
 """
 from __future__ import annotations
 
@@ -19,8 +20,8 @@ import numpy as np
 import soundfile as sf
 
 from ..runtime.files import write_atomic
-from .build import SR, n_frames_for, solver_like
-from .coarticulation import Style, degrade_silver, frame_loudness, perform
+from .build import SR, as_silver, n_frames_for
+from .coarticulation import Style, frame_loudness, perform
 
 SHARE = 0.3            # share of the training lines that also go into a joined line
 MAX_S = 9.3            # a joined line fits one speech-encoder window (speech_encoder.max_piece)
@@ -79,7 +80,7 @@ def write_joined(utt_dir: Path, group: list[dict]) -> dict:
     n = n_frames_for(len(audio))
     face, tongue = perform(segs, n, Style(**json.loads(str(first["style"]))), frame_loudness(audio, n))
     if str(first["quality"]) == "silver":
-        face, tongue = degrade_silver(face, rng) if solver_like(str(first["engine"])) else face, np.zeros_like(tongue)
+        face, tongue = as_silver(face, tongue, str(first["engine"]), rng)
     write_atomic(utt_dir / f"{uid}.wav", lambda f: sf.write(f, audio, SR, format="WAV", subtype="PCM_16"))
     arrays = {k: first[k] for k in ("speaker", "quality", "has_tongue", "style", "engine", "voice", "lang", "warp")}
     arrays.update(

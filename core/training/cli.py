@@ -54,9 +54,9 @@ from .train import (
 
 PRESET_CLIP_FRAMES = 20  # paper 3.1.2: short validation clips of ca. 20 frames
 DEFAULT_REAL = {"queen": 200.0, "fillets": 45.0}  # minutes of real speech (silver) per source (queen: all
-#                                                   its training characters hold, 173 min)
-FACE_STEPS = 10000  # the bundled model's: 37 min at 4.3-5 steps/s on one core, sharing the machine with a
-#                    second training. 20,000 steps did no better
+#                                                   its training characters hold, 174 min)
+FACE_STEPS = 10000  # the bundled model's: 58 min at 2.7-3.0 steps/s of FACE_CHUNKS on one core. 20,000 steps
+#                    of 8 chunks did no better
 FACE_CHUNKS = 12  # chunks of 16 frames per face cVAE step (8 for the tongue): 10,000 steps of 8 drew
 #                  1.3M frames from a corpus of 0.8M: more speech per step, not more steps
 LIP_WEIGHT = 3.0  # the face cVAE's lip-gap distance against its mesh NLL. Whole runs, held-out TTS / real
