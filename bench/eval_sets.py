@@ -2,7 +2,7 @@
 
     python bench/eval_sets.py [--rebuild] [--spot-check]
 
-Four sets, built once and cached under data/eval (gitignored), loaded as `EvalItem`s:
+Five sets, built once and cached under data/eval (gitignored), loaded as `EvalItem`s:
 
 - ``tts``: held-out synthetic speech. A fixed list of sentences (below; written for this set, not
   drawn from the training corpus' grammar) spoken by every flite voice. flite is never used for
@@ -23,6 +23,11 @@ Four sets, built once and cached under data/eval (gitignored), loaded as `EvalIt
   so the F1-by-speaker line reads per language. The validation split is never trained on, but its
   voices and synthesizers are the corpus', so these figures flatter the model: use them to compare
   ways of sealing across languages, not as held-out quality.
+- ``voices``: a development set beside langs: the langs set's espeak-ng lines of each language
+  spoken again, clean, by VOICES_PER_LANGUAGE new settings of that language's voice (variant,
+  pitch, rate and range drawn with VOICES_SEED, no variant a corpus speaker of the voice has).
+  langs holds one voice per language, and one voice can sink a language; this set says whether a
+  low figure is the language or the voice. Speakers are the languages, as in langs.
 
 Ground-truth face curves are not cached: `ground_truth(item)` recomputes them from the phones with
 `performance.perform` (neutral style, the clip's frame loudness), so they follow the current
@@ -45,6 +50,7 @@ import numpy as np
 from voice2face.core.corpus import acted_english as queen
 from voice2face.core.corpus import build as corpus
 from voice2face.core.corpus import coarticulation as performance
+from voice2face.core.corpus import espeak
 from voice2face.core.runtime import audio, features
 from voice2face.core.runtime.aligner import ALIGN_SILPROB, align_pocketsphinx
 from voice2face.core.runtime.files import write_atomic
@@ -332,9 +338,50 @@ def _build_langs(folder: Path) -> list[dict]:
     return out
 
 
+VOICES_PER_LANGUAGE = 3
+VOICES_SEED = 99
+
+
+def voice_settings(lang: str, voice: str, taken: set[str]) -> list[corpus.Speaker]:
+    """VOICES_PER_LANGUAGE settings of espeak voice `voice`, none with a variant in `taken`."""
+    rng = np.random.default_rng([VOICES_SEED, int(hashlib.sha1(lang.encode()).hexdigest()[:8], 16)])
+    free = [v for v in espeak.VARIANTS if v not in taken]
+    variants = rng.choice(free, VOICES_PER_LANGUAGE, replace=False)
+    return [corpus.Speaker(name=f"{lang}{k}", voice=f"{voice}+{v}", f0_mean=0.0, f0_std=0.0, stretch=1.0, neutral=True,
+                           split="val", engine="espeak", lang=lang, rate=int(rng.integers(130, 231)),
+                           pitch=int(rng.integers(25, 81)), prange=int(rng.integers(20, 91)))
+            for k, v in enumerate(variants)]
+
+
+def _build_voices(folder: Path, cache: Path) -> list[dict]:
+    speakers = json.loads((CORPUS / "index.json").read_text())["speakers"].values()
+    lines: dict[str, list[EvalItem]] = {}
+    for it in load("langs", cache):
+        if it.id.startswith("espeak_"):
+            lines.setdefault(it.speaker, []).append(it)
+    voice_of = {}  # a language's first espeak-ng voice ("en", not "en-us")
+    for voice, _ in corpus.ESPEAK_VOICES:
+        voice_of.setdefault(espeak.lang_of(voice), voice)
+    out = []
+    for lang, voice in voice_of.items():
+        if lang not in lines:
+            continue
+        taken = {s["voice"].split("+")[1] for s in speakers if s["voice"].split("+")[0] == voice and "+" in s["voice"]}
+        jobs = [corpus.Job(f"{sp.name}-{i:03d}", sp, it.text, silver=False)
+                for sp in voice_settings(lang, voice, taken) for i, it in enumerate(lines[lang])]
+        with tempfile.TemporaryDirectory() as tmp:
+            spoken = corpus.synthesize_espeak(jobs, Path(tmp) / "espeak")
+        for j in jobs:
+            if j.uid in spoken:
+                samples, segs = spoken[j.uid]
+                out.append(_save(folder, EvalItem(j.uid, samples, [(float(a), float(b), str(p)) for a, b, p in segs],
+                                                  "voices", lang, j.text)))
+    return out
+
+
 # ------------------------------------------------------------------------------------ the cache
-SETS = ("tts", "real", "queen", "langs")
-CHECK_SETS = SETS[:3]  # what the targets are measured on; langs is for development
+SETS = ("tts", "real", "queen", "langs", "voices")
+CHECK_SETS = SETS[:3]  # what the targets are measured on; langs and voices are for development
 
 
 def _version(name: str) -> str:
@@ -347,6 +394,8 @@ def _version(name: str) -> str:
         index = CORPUS / "index.json"
         spec = [hashlib.sha1(index.read_bytes()).hexdigest() if index.is_file() else "", LANGS_PER_LANGUAGE, LANGS_SEED,
                 "text"]
+    elif name == "voices":
+        spec = [_version("langs"), VOICES_PER_LANGUAGE, VOICES_SEED, espeak.VARIANTS, corpus.ESPEAK_VOICES]
     else:
         spec = [queen.LABELLER, queen_speakers(), [queen.MIN_S, queen.MAX_S, queen.SPEECH_DBFS, queen.MIN_SOUND_S]]
     return hashlib.sha1(json.dumps({"format": 3, name: spec}).encode()).hexdigest()[:16]
@@ -394,6 +443,8 @@ def build(name: str, cache: Path = CACHE, jobs: int = 2, force: bool = False) ->
         entries = _build_real(folder)
     elif name == "langs":
         entries = _build_langs(folder)
+    elif name == "voices":
+        entries = _build_voices(folder, Path(cache))
     else:
         entries = _build_queen(folder, Path(cache) / "queen-labels")
     write_atomic(index, json.dumps({"version": _version(name), "items": entries}, indent=1).encode())

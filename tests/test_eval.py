@@ -167,3 +167,16 @@ def test_joined_lines_keep_each_clips_phones_at_its_place_in_the_line():
     first = lines[0]
     assert first.phones == [(0.0, 0.5, "pau"), (0.5, 0.7, "m"), (1.0, 1.5, "pau"), (1.5, 1.7, "m")]
     assert first.samples[16000] == 1 and first.text == "line 0 line 1"
+
+
+def test_voices_settings_are_new_variants_of_the_languages_voice():
+    from voice2face.core.corpus import espeak
+    taken = set(espeak.VARIANTS[:45])
+    settings = eval_sets.voice_settings("de", "de", taken)
+    assert settings == eval_sets.voice_settings("de", "de", taken)  # the same set on every build
+    variants = [s.voice.removeprefix("de+") for s in settings]
+    assert len(set(variants)) == len(settings) == eval_sets.VOICES_PER_LANGUAGE
+    assert not set(variants) & taken and set(variants) <= set(espeak.VARIANTS)
+    assert all(s.engine == "espeak" and s.lang == "de" and s.split == "val" and s.neutral for s in settings)
+    other = eval_sets.voice_settings("eo", "eo", taken)  # drawn per language
+    assert [(s.pitch, s.rate, s.prange) for s in other] != [(s.pitch, s.rate, s.prange) for s in settings]
