@@ -164,7 +164,7 @@ def build_sets(corpus_dir: Path, data, model, gen_minutes: float, gt_frames: int
         raise SystemExit(f"{corpus_dir}: no held-out gold utterances")
     rng = np.random.default_rng(seed)
     masks = {u.uid: _pbm_mask(corpus_dir / "utt" / f"{u.uid}.npz", u.n_frames) for u in val}
-    gt_x = np.concatenate([u.face for u in val]) * to_bundle
+    gt_x = np.concatenate([u.offsets("face") for u in val]) * to_bundle
     gt_y = np.concatenate([u.face_rig for u in val])
     gt_pbm = np.concatenate([masks[u.uid] for u in val])
     if gt_frames and len(gt_x) > gt_frames:

@@ -88,6 +88,19 @@ def test_training_predicts_each_frame_as_inference_does():
     assert torch.allclose(chunk, whole[t0:t0 + frames + 2], atol=1e-5)
 
 
+def test_face_offsets_are_computed_from_the_rig_when_not_stored():
+    from voice2face.core.head import rig
+    rng = np.random.default_rng(3)
+    face_rig = rng.uniform(0, 1, (40, len(FACE_CHANNELS))).astype(np.float32)
+    u = Utterance("u", "s0", 0, np.zeros((1, 1), np.float32), np.zeros((42, 1), np.int64), face_rig, None,
+                  bilabial_times=np.array([]), face_scale=0.004)
+    whole = rig.face_offsets(face_rig) / 0.004
+    np.testing.assert_allclose(u.offsets("face"), whole, rtol=0, atol=1e-5)  # normalized units, about 1
+    np.testing.assert_allclose(u.offsets("face", 7, 18), whole[7:25], rtol=0, atol=1e-5)
+    assert u.offsets("face", 7, 18).shape == (18, whole.shape[1]) and np.abs(whole).max() > 0.5
+    assert u.has("face") and not u.has("tongue")
+
+
 def test_cvae_training_loss_falls(tmp_path):
     torch.manual_seed(0)
     model = small_cvae()

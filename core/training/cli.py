@@ -91,7 +91,7 @@ def neutral_clips(utts: list[Utterance], rng: np.random.Generator, n_clips: int 
         t0 = max(0, min(u.n_frames - PRESET_CLIP_FRAMES, centre - PRESET_CLIP_FRAMES // 2))
         n = min(PRESET_CLIP_FRAMES, u.n_frames - t0)
         clips.append(slice_clip(torch.from_numpy(u.feats), torch.from_numpy(u.windows), t0,
-                                torch.from_numpy(u.face[t0:t0 + n])))
+                                torch.from_numpy(u.offsets("face", t0, n))))
     return clips
 
 
@@ -109,9 +109,8 @@ def batch_gold_share(requested: float, utts: list[Utterance]) -> float | None:
 def gold_arrays(utts: list[Utterance], what: str) -> tuple[np.ndarray, np.ndarray]:
     """Stacked (offsets, rig values) of every gold frame, for the Mesh2Rigs."""
     gold = [u for u in utts if u.quality == 0 and u.tongue_rig is not None]
-    if what == "face":
-        return np.concatenate([u.face for u in gold]), np.concatenate([u.face_rig for u in gold])
-    return np.concatenate([u.tongue for u in gold]), np.concatenate([u.tongue_rig for u in gold])
+    return (np.concatenate([u.offsets(what) for u in gold]),
+            np.concatenate([u.face_rig if what == "face" else u.tongue_rig for u in gold]))
 
 
 def cvae_config(front_end: str, out_dim: int, z_dim: int = 16) -> CVAEConfig:
@@ -125,7 +124,8 @@ def train_networks(data: Corpus, work: Path, front_end: str, face_cfg: CVAETrain
                    tongue_cfg: CVAETrainConfig, m2r_cfg: Mesh2RigTrainConfig) -> tuple[CVAE, CVAE, FaceMesh2Rig, dict]:
     """The data-parallel stages (every rank): both cVAEs and the face Mesh2Rig, with their last losses."""
     work.mkdir(parents=True, exist_ok=True)
-    d_face, d_tongue = data.train[0].face.shape[1], next(u for u in data.train if u.tongue is not None).tongue.shape[1]
+    d_face = data.train[0].offsets("face", 0, 1).shape[1]
+    d_tongue = next(u for u in data.train if u.has("tongue")).tongue.shape[1]
     face, tongue = CVAE(cvae_config(front_end, d_face)), CVAE(cvae_config(front_end, d_tongue, z_dim=4))
     summary: dict = {}
     hist = train_cvae(face, data.train, "face", face_cfg, work / "face_cvae.pt", face_normal_loss(data.face_scale),

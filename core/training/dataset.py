@@ -31,12 +31,28 @@ class Utterance:
     face_rig: np.ndarray          # (n_frames, P) rig curves (for silver: degraded, mesh use only)
     tongue_rig: np.ndarray | None  # (n_frames, Pt), None where the utterance has no tongue
     bilabial_times: np.ndarray     # centres (s) of the utterance's /p b m/ segments
-    face: np.ndarray | None = None    # (n_frames, D) normalized face offsets, set by `load_corpus`
-    tongue: np.ndarray | None = None  # (n_frames, Dt) normalized tongue offsets
+    face: np.ndarray | None = None    # (n_frames, D) normalized face offsets where stored; else see `offsets`
+    tongue: np.ndarray | None = None  # (n_frames, Dt) normalized tongue offsets, set by `load_corpus`
+    face_scale: float = 1.0           # divides the face offsets computed from face_rig (`load_corpus` sets it)
 
     @property
     def n_frames(self) -> int:
         return len(self.face_rig)
+
+    def has(self, target: str) -> bool:
+        """Whether the utterance has `target` ("face" or "tongue") offsets to learn."""
+        return target == "face" or self.tongue is not None
+
+    def offsets(self, target: str, t0: int = 0, n: int | None = None) -> np.ndarray:
+        """Normalized `target` offsets of frames t0 .. t0 + n (to the end without n). Face offsets not
+        stored are computed from the rig curves when asked: stored, a 431 min corpus's took 13 GB
+        (4,281 values a frame), most of what training held, and a 18-frame chunk costs about 1 ms."""
+        end = None if n is None else t0 + n
+        if target == "tongue":
+            return self.tongue[t0:end]
+        if self.face is not None:
+            return self.face[t0:end]
+        return rig.face_offsets(self.face_rig[t0:end]) / self.face_scale
 
 
 @dataclass
@@ -128,13 +144,12 @@ def load_corpus(folder: str | Path, cfg: CVAEConfig, limit: int | None = None) -
     stats = features.FeatureStats.fit([u.feats for u in train])
     for u in utts:
         u.feats = stats.apply(u.feats).astype(np.float32)
-    for u in utts:  # offsets in metres first, computed once; normalized in place below
-        u.face = rig.face_offsets(u.face_rig)
+    for u in utts:  # tongue offsets in metres first, normalized in place below; face offsets on demand
         u.tongue = _tongue_offsets(u.tongue_rig) if u.tongue_rig is not None else None
-    face_scale = float(np.sqrt(np.mean([np.mean(u.face ** 2) for u in train])))
+    face_scale = float(np.sqrt(np.mean([np.mean(rig.face_offsets(u.face_rig) ** 2) for u in train])))
     tongue_scale = float(np.sqrt(np.mean([np.mean(u.tongue ** 2) for u in train if u.tongue is not None])))
     for u in utts:
-        u.face /= face_scale
+        u.face_scale = face_scale
         if u.tongue is not None:
             u.tongue /= tongue_scale
     return Corpus(train, val, [u for u in val if u.speaker in neutral], stats, face_scale, tongue_scale)

@@ -69,7 +69,7 @@ def sample_batch(utts: list[Utterance], target: str, rng: np.random.Generator, c
         lo = int(w.min())
         feats.append(u.feats[lo:int(w.max()) + 1])
         wins.append(w - lo)
-        tgts.append(getattr(u, target)[t0:t0 + frames + 2])
+        tgts.append(u.offsets(target, t0, frames + 2))
         qual.append(u.quality)
     n_bins = max(len(f) for f in feats)
     feats = [np.pad(f, ((0, n_bins - len(f)), (0, 0))) for f in feats]
@@ -297,7 +297,7 @@ def train_cvae(model: CVAE, utts: list[Utterance], target: str, cfg: CVAETrainCo
     Under torchrun each rank draws cfg.chunks chunks per step (global batch: world size x chunks),
     rank 0 logs and checkpoints, and the history is this rank's own loss.
     """
-    utts = [u for u in utts if getattr(u, target) is not None]
+    utts = [u for u in utts if u.has(target)]
     rng, opt, ckpt, start = _start_or_resume(model, cfg.lr, cfg.seed, ckpt_path, cfg.checkpoint_s)
     objective = _parallel(_CVAEObjective(model))
     progress = Progress(name, cfg.steps, start, _rank0(log))
