@@ -46,7 +46,7 @@ class Utterance:
     def offsets(self, target: str, t0: int = 0, n: int | None = None) -> np.ndarray:
         """Normalized `target` offsets of frames t0 .. t0 + n (to the end without n). Face offsets not
         stored are computed from the rig curves when asked: stored, a 431 min corpus's took 13 GB
-        (4,281 values a frame), most of what training held, and a 18-frame chunk costs about 1 ms."""
+        (4,281 values a frame), most of what training held, and an 18-frame chunk costs about 1 ms."""
         end = None if n is None else t0 + n
         if target == "tongue":
             return self.tongue[t0:end]
