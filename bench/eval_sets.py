@@ -348,8 +348,7 @@ def voice_settings(lang: str, voice: str, taken: set[str]) -> list[corpus.Speake
     free = [v for v in espeak.VARIANTS if v not in taken]
     variants = rng.choice(free, VOICES_PER_LANGUAGE, replace=False)
     return [corpus.Speaker(name=f"{lang}{k}", voice=f"{voice}+{v}", f0_mean=0.0, f0_std=0.0, stretch=1.0, neutral=True,
-                           split="val", engine="espeak", lang=lang, rate=int(rng.integers(130, 231)),
-                           pitch=int(rng.integers(25, 81)), prange=int(rng.integers(20, 91)))
+                           split="val", engine="espeak", lang=lang, **corpus.espeak_prosody(rng))
             for k, v in enumerate(variants)]
 
 
@@ -366,7 +365,7 @@ def _build_voices(folder: Path, cache: Path) -> list[dict]:
     for lang, voice in voice_of.items():
         if lang not in lines:
             continue
-        taken = {s["voice"].split("+")[1] for s in speakers if s["voice"].split("+")[0] == voice and "+" in s["voice"]}
+        taken = {s["voice"].split("+")[1] for s in speakers if s["voice"].startswith(voice + "+")}
         jobs = [corpus.Job(f"{sp.name}-{i:03d}", sp, it.text, silver=False)
                 for sp in voice_settings(lang, voice, taken) for i, it in enumerate(lines[lang])]
         with tempfile.TemporaryDirectory() as tmp:

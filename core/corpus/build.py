@@ -210,11 +210,16 @@ def _espeak_speakers(seed: int) -> list[tuple[int, Speaker]]:
                 split="val" if k in val else "train",
                 engine="espeak",
                 lang=espeak.lang_of(voice),
-                rate=175 if default else int(rng.integers(130, 231)),
-                pitch=50 if default else int(rng.integers(25, 81)),
-                prange=50 if default else int(rng.integers(20, 91)),
+                **(dict(rate=175, pitch=50, prange=50) if default else espeak_prosody(rng)),
             )))
     return out
+
+
+def espeak_prosody(rng: np.random.Generator) -> dict[str, int]:
+    """A non-default espeak-ng speaker's rate (words per minute), base pitch and pitch range."""
+    rate = int(rng.integers(130, 231))
+    pitch = int(rng.integers(25, 81))
+    return dict(rate=rate, pitch=pitch, prange=int(rng.integers(20, 91)))
 
 
 def make_speakers(seed: int, engines: tuple[str, ...] = ENGINES) -> list[Speaker]:
