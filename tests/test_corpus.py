@@ -2,11 +2,7 @@
 import ctypes.util
 import json
 import math
-import os
 import shutil
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -273,32 +269,6 @@ def test_espeak_p_segment_contains_the_closure(voice):
         raw_start = min((rs for rs, _, rp in raw if rp == "p" and 0 <= rs - s < 0.15), key=lambda r: r - s)
         moved += raw_start - s > 0.02
     assert checked >= 2 and moved >= checked - 1
-
-
-@needs_espeak
-def test_generated_timbre_changes_the_voice_not_the_phones(tmp_path):
-    """A timbre's variant file is read from the linked data folder: the same text in the same voice
-    keeps its phones but sounds different (a missing variant would fall back to the plain voice)."""
-    speakers = corpus.make_speakers(0)
-    timbres = [s for s in speakers if espeak.timbre_of(s.voice) is not None]
-    assert timbres and all(s.split == "train" and s.name.endswith("t") for s in timbres)
-    assert len(timbres) < len([s for s in speakers if s.engine == "espeak" and s.split == "train"])
-    seed = espeak.timbre_of(timbres[0].voice)
-    assert espeak.timbre_variant(seed) == espeak.timbre_variant(seed) != espeak.timbre_variant(seed + 1)
-    text = "a happy puppy paid a cheap pipe"
-    plain = espeak.Espeak().synth(text, "en")  # this process's library stays on its own data
-    job = dict(uid="t", text=text, voice=f"en+{espeak.TIMBRE}{seed}", rate=175, pitch=50, range=50)
-    (tmp_path / "jobs.json").write_text(json.dumps([job]))
-    out = tmp_path / "out"
-    out.mkdir()
-    subprocess.run([sys.executable, "-m", espeak.__name__, str(tmp_path / "jobs.json"), str(out)], check=True,
-                   env=dict(os.environ, PYTHONPATH=str(Path(espeak.__file__).parents[3])))
-    audio, _ = sf.read(out / "t.wav", dtype="float32")
-    events = json.loads((out / "t.json").read_text())["events"]
-    assert [m for _, m in events] == [m for _, m in plain[1]]
-    n = min(len(audio), len(plain[0]))
-    spectrum = [np.log(np.abs(np.fft.rfft(a[:n])) + 1e-6) for a in (audio, plain[0])]
-    assert np.abs(spectrum[0] - spectrum[1]).mean() > 0.3
 
 
 @needs_espeak

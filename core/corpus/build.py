@@ -9,8 +9,7 @@ TTS engines (gold; flite is never used: its voices are the held-out test set):
   where installed the Italian lp/pc and Finnish suo/hy diphone voices (SAMPA phones mapped through
   espeak's table); exact phone end times from `utt.save.segs`; one festival process per batch.
 - espeak: espeak-ng through libespeak-ng's C API (core/espeak.py) in English, German, Spanish,
-  French, Dutch, Italian, Portuguese and many pseudo-languages with voice variants (named, or for
-  half the styled training speakers a generated timbre), rate, pitch and pitch range; exact
+  French, Dutch, Italian and Portuguese with voice variants, rate, pitch and pitch range; exact
   phone starts from its phoneme events, stop closures moved onto the stops, padded with silence.
 Real speech (`--real`, always silver: automatic labels, mesh only, not degraded): core/queen.py
 (acted English, subtitles force-aligned) and core/fillets.py (acted Dutch, DTW to espeak).
@@ -65,7 +64,6 @@ VAL_SLOTS = (6, 7)  # per voice: held out (one neutral, one styled)
 # voices with 6 speakers also hold out slot 4 (styled); slot 0 is the voice's default setting
 ESPEAK_VOICES = (("en", 6), ("en-us", 6), ("de", 4), ("es", 4), ("fr", 4), ("nl", 4), ("it", 4), ("pt", 4),
                  *((voice, 3) for voice in espeak.PSEUDO_VOICES))
-TIMBRE_SHARE = 0.5  # share of non-default training espeak-ng speakers with a generated timbre (espeak.timbre_variant)
 SILVER_SHARE = 0.1  # share of TTS training utterances degraded to the silver tier (real speech is the rest)
 AUGMENT_SHARE = 0.6  # share of utterances (train and val) with augmented recording conditions
 WARP_SHARE, WARP_RANGE = 0.5, (0.86, 1.16)  # share of utterances with a vocal-tract warp, and its factors
@@ -204,12 +202,8 @@ def _espeak_speakers(seed: int) -> list[tuple[int, Speaker]]:
             default = k == 0
             neutral = k in neutral_slots
             variant = espeak.VARIANTS[int(rng.integers(len(espeak.VARIANTS)))]
-            timbre_rng = np.random.default_rng([seed, 7_500 + v, k])  # its own stream: other draws unchanged
-            timbre = not default and k not in val and timbre_rng.random() < TIMBRE_SHARE
-            if timbre:
-                variant = f"{espeak.TIMBRE}{int(timbre_rng.integers(1 << 30))}"
             out.append((k, Speaker(
-                name=f"espeak_{voice.replace('-', '')}{k}{'t' if timbre else ''}",
+                name=f"espeak_{voice.replace('-', '')}{k}",
                 voice=voice if default else f"{voice}+{variant}",
                 f0_mean=0.0, f0_std=0.0, stretch=1.0,
                 neutral=neutral,

@@ -12,13 +12,6 @@ The library keeps global state, so each corpus batch runs in its own process:
 reads [{"uid", "text", "voice", "rate", "pitch", "range"}], writes OUTDIR/<uid>.wav (22.05 kHz) and
 OUTDIR/<uid>.json ({"sr", "n_samples", "events": [[sample, mnemonic], ...]}).
 
-A voice's variant is one of espeak-ng's named variant files (VARIANTS) or a generated timbre
-("de+timbre123", `timbre_variant`): random formants, voicing, consonant loudness, tone, flutter,
-roughness, echo, sometimes the Klatt synthesizer. The named variants are some fifty timbres, and one
-unusual held-out timbre (anika's weak voicing) could sink a language; generated timbres widen what the
-model hears. libespeak-ng reads variants only from its data folder, so a batch with timbres runs on a
-folder of links to the library's own data plus those variant files (`data_with_timbres`).
-
 Mapping to the project's phones (`to_phones`): an explicit table for espeak's common mnemonics
 (English, German, Spanish, French, Dutch, Italian, Portuguese), then the mnemonic without its
 modifiers (`:` length, `;` palatalized, `~` nasal, `#` `-` `^` `/` variants), then its first
@@ -55,36 +48,6 @@ VARIANTS = ("m1", "m2", "m3", "m4", "m5", "m6", "m7", "f1", "f2", "f3", "f4", "f
             "Marco", "Mario", "Michael", "Mike", "adam", "anika", "belinda", "benjamin", "caleb", "david",
             "ed", "edward", "iven", "john", "linda", "max", "michel", "norbert", "pablo", "paul", "pedro",
             "quincy", "rob", "robert", "steph", "travis", "victor", "zac")
-
-TIMBRE = "timbre"  # variant-name prefix of a generated timbre: "timbre" + its seed
-
-
-def timbre_variant(seed: int) -> str:
-    """The espeak-ng variant file of generated timbre `seed` (deterministic): a vocal-tract length
-    (all formant frequencies scaled together, each a little on its own), random formant heights and
-    widths, voicing and consonant amplitudes, spectral tone, flutter, roughness; a quarter on the
-    Klatt synthesizer with breath, a quarter with echo."""
-    rng = np.random.default_rng([7_919, seed])
-    tract = rng.uniform(0.88, 1.15)
-    lines = ["language variant", f"name {TIMBRE}{seed}"]
-    for n in range(9):
-        freq = 100 * tract * rng.uniform(0.96, 1.04) if 1 <= n <= 5 else 100
-        lines.append(f"formant {n} {freq:.0f} {rng.uniform(50, 180):.0f} {rng.uniform(70, 160):.0f}")
-    lines += [f"voicing {rng.integers(25, 111)}", f"consonants {rng.integers(40, 131)} {rng.integers(40, 131)}",
-              "tone " + " ".join(f"{f} {rng.integers(20, 256)}" for f in (300, 900, 1800, 3000)),
-              f"flutter {rng.integers(0, 31)}", f"roughness {rng.integers(0, 6)}"]
-    if rng.random() < 0.25:
-        lines += [f"klatt {rng.integers(1, 5)}", "breath " + " ".join(str(rng.integers(0, 40)) for _ in range(8))]
-    if rng.random() < 0.25:
-        lines.append(f"echo {rng.integers(20, 121)} {rng.integers(5, 26)}")
-    return "\n".join(lines) + "\n"
-
-
-def timbre_of(voice: str) -> int | None:
-    """The timbre seed of an espeak voice name ("de+timbre123" -> 123), None for a named variant."""
-    variant = voice.partition("+")[2]
-    return int(variant[len(TIMBRE):]) if variant.startswith(TIMBRE) else None
-
 
 # small word lists (meaning is not the point: varied phones, many lip consonants)
 WORDS = {
@@ -342,13 +305,13 @@ _CALLBACK = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.POINTER(ctypes.c_short), ctype
 class Espeak:
     """One libespeak-ng instance (the library is process-global: make one per process)."""
 
-    def __init__(self, lib: str = "libespeak-ng.so.1", data: Path | None = None):
+    def __init__(self, lib: str = "libespeak-ng.so.1"):
         self.lib = ctypes.CDLL(lib)
         self.lib.espeak_Initialize.restype = ctypes.c_int
         self.lib.espeak_SetVoiceByName.argtypes = [ctypes.c_char_p]
         self.lib.espeak_Synth.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_uint, ctypes.c_int,
                                           ctypes.c_uint, ctypes.c_uint, ctypes.c_void_p, ctypes.c_void_p]
-        self.sr = self.lib.espeak_Initialize(AUDIO_OUTPUT_SYNCHRONOUS, 0, str(data).encode() if data else None,
+        self.sr = self.lib.espeak_Initialize(AUDIO_OUTPUT_SYNCHRONOUS, 0, None,
                                              INITIALIZE_PHONEME_EVENTS | INITIALIZE_DONT_EXIT)
         if self.sr <= 0:
             raise RuntimeError("espeak_Initialize failed")
@@ -385,32 +348,10 @@ class Espeak:
         return (audio.astype(np.float32) / 32768.0), list(self._events)
 
 
-def data_with_timbres(folder: Path, seeds: set[int], lib: str = "libespeak-ng.so.1") -> Path:
-    """A data folder for `Espeak(data=...)`: links to every file of libespeak-ng's own data folder,
-    and the generated timbres' variant files beside the named ones."""
-    cdll = ctypes.CDLL(lib)
-    cdll.espeak_Info.restype = ctypes.c_char_p
-    cdll.espeak_ng_InitializePath(None)
-    home = ctypes.c_char_p()
-    cdll.espeak_Info(ctypes.byref(home))
-    system = Path(home.value.decode())
-    data = folder / "espeak-ng-data"
-    for src in system.rglob("*"):
-        if not src.is_dir():
-            dst = data / src.relative_to(system)
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            dst.symlink_to(src)
-    for seed in seeds:
-        (data / "voices" / "!v" / f"{TIMBRE}{seed}").write_text(timbre_variant(seed))
-    return folder
-
-
 def _worker(jobs_path: Path, out: Path) -> None:
     import soundfile as sf
-    jobs = json.loads(jobs_path.read_text())
-    seeds = {t for t in (timbre_of(job["voice"]) for job in jobs) if t is not None}
-    eng = Espeak(data=data_with_timbres(out / "data", seeds) if seeds else None)
-    for job in jobs:
+    eng = Espeak()
+    for job in json.loads(jobs_path.read_text()):
         try:
             audio, events = eng.synth(job["text"], job["voice"], job["rate"], job["pitch"], job["range"])
         except Exception as exc:  # one bad utterance must not lose the batch
