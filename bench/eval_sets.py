@@ -2,7 +2,7 @@
 
     python bench/eval_sets.py [--rebuild] [--spot-check]
 
-Five sets, built once and cached under data/eval (gitignored), loaded as `EvalItem`s:
+Six sets, built once and cached under data/eval (gitignored), loaded as `EvalItem`s:
 
 - ``tts``: held-out synthetic speech. A fixed list of sentences (below; written for this set, not
   drawn from the training corpus' grammar) spoken by every flite voice. flite is never used for
@@ -28,6 +28,10 @@ Five sets, built once and cached under data/eval (gitignored), loaded as `EvalIt
   pitch, rate and range drawn with VOICES_SEED, no variant a corpus speaker of the voice has).
   langs holds one voice per language, and one voice can sink a language; this set says whether a
   low figure is the language or the voice. Speakers are the languages, as in langs.
+- ``rates``: a development set beside langs: the langs set's espeak-ng lines, each spoken again, clean,
+  in its own held-out setting (variant, pitch, range) at each of RATES words per minute. Its speakers
+  are the rates, so the F1-by-speaker line says how closure holds up as speech gets faster (of the
+  voices set's settings, rate is the one that goes with a voice's F1).
 
 Ground-truth face curves are not cached: `ground_truth(item)` recomputes them from the phones with
 `performance.perform` (neutral style, the clip's frame loudness), so they follow the current
@@ -352,6 +356,43 @@ def voice_settings(lang: str, voice: str, taken: set[str]) -> list[corpus.Speake
             for k, v in enumerate(variants)]
 
 
+RATES = (140, 180, 220)  # espeak-ng words per minute; the corpus draws 130-230
+
+
+def rate_settings(speaker: dict) -> list[corpus.Speaker]:
+    """A corpus espeak-ng speaker (its index entry) at each of RATES, all else kept."""
+    return [corpus.Speaker(name=f"{rate}wpm", voice=speaker["voice"], f0_mean=0.0, f0_std=0.0, stretch=1.0, neutral=True,
+                           split="val", engine="espeak", lang=speaker["lang"], rate=rate, pitch=speaker["pitch"],
+                           prange=speaker["prange"]) for rate in RATES]
+
+
+def _spoken(folder: Path, jobs: list[corpus.Job], name: str, speaker) -> list[dict]:
+    """Synthesize the jobs and save each as an item of set `name`, its speaker `speaker(job)`."""
+    with tempfile.TemporaryDirectory() as tmp:
+        spoken = corpus.synthesize_espeak(jobs, Path(tmp) / "espeak")
+    out = []
+    for j in jobs:
+        if j.uid in spoken:
+            samples, segs = spoken[j.uid]
+            out.append(_save(folder, EvalItem(j.uid, samples, [(float(a), float(b), str(p)) for a, b, p in segs],
+                                              name, speaker(j), j.text)))
+    return out
+
+
+def _build_rates(folder: Path, cache: Path) -> list[dict]:
+    speakers = json.loads((CORPUS / "index.json").read_text())["speakers"]
+    lines: dict[str, list[EvalItem]] = {}  # by corpus speaker
+    for it in load("langs", cache):
+        if it.id.startswith("espeak_"):
+            lines.setdefault(it.id.rsplit("-", 1)[0], []).append(it)
+    out = []
+    for name, items in sorted(lines.items()):
+        jobs = [corpus.Job(f"{name}-{sp.name}-{i:03d}", sp, it.text, silver=False)
+                for sp in rate_settings(speakers[name]) for i, it in enumerate(items)]
+        out += _spoken(folder, jobs, "rates", lambda j: j.speaker.name)
+    return out
+
+
 def _build_voices(folder: Path, cache: Path) -> list[dict]:
     speakers = json.loads((CORPUS / "index.json").read_text())["speakers"].values()
     lines: dict[str, list[EvalItem]] = {}
@@ -368,19 +409,13 @@ def _build_voices(folder: Path, cache: Path) -> list[dict]:
         taken = {s["voice"].split("+")[1] for s in speakers if s["voice"].startswith(voice + "+")}
         jobs = [corpus.Job(f"{sp.name}-{i:03d}", sp, it.text, silver=False)
                 for sp in voice_settings(lang, voice, taken) for i, it in enumerate(lines[lang])]
-        with tempfile.TemporaryDirectory() as tmp:
-            spoken = corpus.synthesize_espeak(jobs, Path(tmp) / "espeak")
-        for j in jobs:
-            if j.uid in spoken:
-                samples, segs = spoken[j.uid]
-                out.append(_save(folder, EvalItem(j.uid, samples, [(float(a), float(b), str(p)) for a, b, p in segs],
-                                                  "voices", lang, j.text)))
+        out += _spoken(folder, jobs, "voices", lambda j: j.speaker.lang)
     return out
 
 
 # ------------------------------------------------------------------------------------ the cache
-SETS = ("tts", "real", "queen", "langs", "voices")
-CHECK_SETS = SETS[:3]  # what the targets are measured on; langs and voices are for development
+SETS = ("tts", "real", "queen", "langs", "voices", "rates")
+CHECK_SETS = SETS[:3]  # what the targets are measured on; langs, voices and rates are for development
 
 
 def _version(name: str) -> str:
@@ -395,6 +430,8 @@ def _version(name: str) -> str:
                 "text"]
     elif name == "voices":
         spec = [_version("langs"), VOICES_PER_LANGUAGE, VOICES_SEED, espeak.VARIANTS, corpus.ESPEAK_VOICES]
+    elif name == "rates":
+        spec = [_version("langs"), RATES]
     else:
         spec = [queen.LABELLER, queen_speakers(), [queen.MIN_S, queen.MAX_S, queen.SPEECH_DBFS, queen.MIN_SOUND_S]]
     return hashlib.sha1(json.dumps({"format": 3, name: spec}).encode()).hexdigest()[:16]
@@ -444,6 +481,8 @@ def build(name: str, cache: Path = CACHE, jobs: int = 2, force: bool = False) ->
         entries = _build_langs(folder)
     elif name == "voices":
         entries = _build_voices(folder, Path(cache))
+    elif name == "rates":
+        entries = _build_rates(folder, Path(cache))
     else:
         entries = _build_queen(folder, Path(cache) / "queen-labels")
     write_atomic(index, json.dumps({"version": _version(name), "items": entries}, indent=1).encode())

@@ -180,3 +180,12 @@ def test_voices_settings_are_new_variants_of_the_languages_voice():
     assert all(s.engine == "espeak" and s.lang == "de" and s.split == "val" and s.neutral for s in settings)
     other = eval_sets.voice_settings("eo", "eo", taken)  # drawn per language
     assert [(s.pitch, s.rate, s.prange) for s in other] != [(s.pitch, s.rate, s.prange) for s in settings]
+
+
+def test_rates_settings_keep_the_speakers_voice_and_change_only_its_rate():
+    entry = dict(voice="de+anika", lang="de", rate=214, pitch=68, prange=87, engine="espeak", split="val")
+    settings = eval_sets.rate_settings(entry)
+    assert [s.rate for s in settings] == list(eval_sets.RATES)
+    assert {(s.voice, s.lang, s.pitch, s.prange, s.engine, s.split) for s in settings} == {("de+anika", "de", 68, 87,
+                                                                                            "espeak", "val")}
+    assert len({s.name for s in settings}) == len(settings)
