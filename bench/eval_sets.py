@@ -46,6 +46,7 @@ import re
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -351,9 +352,13 @@ def voice_settings(lang: str, voice: str, taken: set[str]) -> list[corpus.Speake
     rng = np.random.default_rng([VOICES_SEED, int(hashlib.sha1(lang.encode()).hexdigest()[:8], 16)])
     free = [v for v in espeak.VARIANTS if v not in taken]
     variants = rng.choice(free, VOICES_PER_LANGUAGE, replace=False)
-    return [corpus.Speaker(name=f"{lang}{k}", voice=f"{voice}+{v}", f0_mean=0.0, f0_std=0.0, stretch=1.0, neutral=True,
-                           split="val", engine="espeak", lang=lang, **corpus.espeak_prosody(rng))
-            for k, v in enumerate(variants)]
+    return [_held_out(f"{lang}{k}", f"{voice}+{v}", lang, **corpus.espeak_prosody(rng)) for k, v in enumerate(variants)]
+
+
+def _held_out(name: str, voice: str, lang: str, rate: int, pitch: int, prange: int) -> corpus.Speaker:
+    """A neutral held-out espeak-ng speaker of a development set."""
+    return corpus.Speaker(name=name, voice=voice, f0_mean=0.0, f0_std=0.0, stretch=1.0, neutral=True, split="val",
+                          engine="espeak", lang=lang, rate=rate, pitch=pitch, prange=prange)
 
 
 RATES = (140, 180, 220)  # espeak-ng words per minute; the corpus draws 130-230
@@ -361,12 +366,20 @@ RATES = (140, 180, 220)  # espeak-ng words per minute; the corpus draws 130-230
 
 def rate_settings(speaker: dict) -> list[corpus.Speaker]:
     """A corpus espeak-ng speaker (its index entry) at each of RATES, all else kept."""
-    return [corpus.Speaker(name=f"{rate}wpm", voice=speaker["voice"], f0_mean=0.0, f0_std=0.0, stretch=1.0, neutral=True,
-                           split="val", engine="espeak", lang=speaker["lang"], rate=rate, pitch=speaker["pitch"],
-                           prange=speaker["prange"]) for rate in RATES]
+    return [_held_out(f"{rate}wpm", speaker["voice"], speaker["lang"], rate, speaker["pitch"], speaker["prange"])
+            for rate in RATES]
 
 
-def _spoken(folder: Path, jobs: list[corpus.Job], name: str, speaker) -> list[dict]:
+def _espeak_lines(cache: Path, key: Callable[[EvalItem], str]) -> dict[str, list[EvalItem]]:
+    """The langs set's espeak-ng lines grouped by `key`, in the set's order."""
+    lines: dict[str, list[EvalItem]] = {}
+    for it in load("langs", cache):
+        if it.id.startswith("espeak_"):
+            lines.setdefault(key(it), []).append(it)
+    return lines
+
+
+def _spoken(folder: Path, jobs: list[corpus.Job], name: str, speaker: Callable[[corpus.Job], str]) -> list[dict]:
     """Synthesize the jobs and save each as an item of set `name`, its speaker `speaker(job)`."""
     with tempfile.TemporaryDirectory() as tmp:
         spoken = corpus.synthesize_espeak(jobs, Path(tmp) / "espeak")
@@ -381,12 +394,8 @@ def _spoken(folder: Path, jobs: list[corpus.Job], name: str, speaker) -> list[di
 
 def _build_rates(folder: Path, cache: Path) -> list[dict]:
     speakers = json.loads((CORPUS / "index.json").read_text())["speakers"]
-    lines: dict[str, list[EvalItem]] = {}  # by corpus speaker
-    for it in load("langs", cache):
-        if it.id.startswith("espeak_"):
-            lines.setdefault(it.id.rsplit("-", 1)[0], []).append(it)
     out = []
-    for name, items in sorted(lines.items()):
+    for name, items in sorted(_espeak_lines(cache, lambda it: it.id.rsplit("-", 1)[0]).items()):  # by corpus speaker
         jobs = [corpus.Job(f"{name}-{sp.name}-{i:03d}", sp, it.text, silver=False)
                 for sp in rate_settings(speakers[name]) for i, it in enumerate(items)]
         out += _spoken(folder, jobs, "rates", lambda j: j.speaker.name)
@@ -395,10 +404,7 @@ def _build_rates(folder: Path, cache: Path) -> list[dict]:
 
 def _build_voices(folder: Path, cache: Path) -> list[dict]:
     speakers = json.loads((CORPUS / "index.json").read_text())["speakers"].values()
-    lines: dict[str, list[EvalItem]] = {}
-    for it in load("langs", cache):
-        if it.id.startswith("espeak_"):
-            lines.setdefault(it.speaker, []).append(it)
+    lines = _espeak_lines(cache, lambda it: it.speaker)  # by language
     voice_of = {}  # a language's first espeak-ng voice ("en", not "en-us")
     for voice, _ in corpus.ESPEAK_VOICES:
         voice_of.setdefault(espeak.lang_of(voice), voice)

@@ -217,9 +217,7 @@ def _espeak_speakers(seed: int) -> list[tuple[int, Speaker]]:
 
 def espeak_prosody(rng: np.random.Generator) -> dict[str, int]:
     """A non-default espeak-ng speaker's rate (words per minute), base pitch and pitch range."""
-    rate = int(rng.integers(130, 231))
-    pitch = int(rng.integers(25, 81))
-    return dict(rate=rate, pitch=pitch, prange=int(rng.integers(20, 91)))
+    return dict(rate=int(rng.integers(130, 231)), pitch=int(rng.integers(25, 81)), prange=int(rng.integers(20, 91)))
 
 
 def make_speakers(seed: int, engines: tuple[str, ...] = ENGINES) -> list[Speaker]:
