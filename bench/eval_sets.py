@@ -345,7 +345,6 @@ def _build_langs(folder: Path) -> list[dict]:
 
 VOICES_PER_LANGUAGE = 3
 VOICES_SEED = 99
-VOICES_RATES = (130, 230)  # words per minute: the corpus's range when the set was made (the set is kept as it was)
 
 
 def voice_settings(lang: str, voice: str, taken: set[str]) -> list[corpus.Speaker]:
@@ -353,8 +352,7 @@ def voice_settings(lang: str, voice: str, taken: set[str]) -> list[corpus.Speake
     rng = np.random.default_rng([VOICES_SEED, int(hashlib.sha1(lang.encode()).hexdigest()[:8], 16)])
     free = [v for v in espeak.VARIANTS if v not in taken]
     variants = rng.choice(free, VOICES_PER_LANGUAGE, replace=False)
-    return [_held_out(f"{lang}{k}", f"{voice}+{v}", lang, **corpus.espeak_prosody(rng, VOICES_RATES))
-            for k, v in enumerate(variants)]
+    return [_held_out(f"{lang}{k}", f"{voice}+{v}", lang, **corpus.espeak_prosody(rng)) for k, v in enumerate(variants)]
 
 
 def _held_out(name: str, voice: str, lang: str, rate: int, pitch: int, prange: int) -> corpus.Speaker:
@@ -363,7 +361,7 @@ def _held_out(name: str, voice: str, lang: str, rate: int, pitch: int, prange: i
                           engine="espeak", lang=lang, rate=rate, pitch=pitch, prange=prange)
 
 
-RATES = (140, 180, 220)  # espeak-ng words per minute
+RATES = (140, 180, 220)  # espeak-ng words per minute; the corpus draws 130-230
 
 
 def rate_settings(speaker: dict) -> list[corpus.Speaker]:

@@ -64,9 +64,6 @@ VAL_SLOTS = (6, 7)  # per voice: held out (one neutral, one styled)
 # voices with 6 speakers also hold out slot 4 (styled); slot 0 is the voice's default setting
 ESPEAK_VOICES = (("en", 6), ("en-us", 6), ("de", 4), ("es", 4), ("fr", 4), ("nl", 4), ("it", 4), ("pt", 4),
                  *((voice, 3) for voice in espeak.PSEUDO_VOICES))
-# words per minute of a non-default espeak-ng speaker; reaching well past the default 175 because
-# faster speech closes less (docs/evaluation.md, the rates set)
-ESPEAK_RATES = (130, 300)
 SILVER_SHARE = 0.1  # share of TTS training utterances degraded to the silver tier (real speech is the rest)
 AUGMENT_SHARE = 0.6  # share of utterances (train and val) with augmented recording conditions
 WARP_SHARE, WARP_RANGE = 0.5, (0.86, 1.16)  # share of utterances with a vocal-tract warp, and its factors
@@ -218,11 +215,9 @@ def _espeak_speakers(seed: int) -> list[tuple[int, Speaker]]:
     return out
 
 
-def espeak_prosody(rng: np.random.Generator, rates: tuple[int, int] = ESPEAK_RATES) -> dict[str, int]:
-    """A non-default espeak-ng speaker's rate (words per minute, from the inclusive range `rates`),
-    base pitch and pitch range."""
-    return dict(rate=int(rng.integers(rates[0], rates[1] + 1)), pitch=int(rng.integers(25, 81)),
-                prange=int(rng.integers(20, 91)))
+def espeak_prosody(rng: np.random.Generator) -> dict[str, int]:
+    """A non-default espeak-ng speaker's rate (words per minute), base pitch and pitch range."""
+    return dict(rate=int(rng.integers(130, 231)), pitch=int(rng.integers(25, 81)), prange=int(rng.integers(20, 91)))
 
 
 def make_speakers(seed: int, engines: tuple[str, ...] = ENGINES) -> list[Speaker]:
