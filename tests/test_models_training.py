@@ -145,31 +145,6 @@ def test_cvae_training_resumes_after_kill(tmp_path):
         assert torch.allclose(a, b, atol=1e-6), k
 
 
-def test_cvae_forks_end_as_the_mean_of_their_weights(tmp_path):
-    """Fork 0 is the single run itself; fork 1 leaves it at fork_at with its own data; the model is their mean."""
-    cfg = CVAETrainConfig(steps=40, chunks=2, chunk_frames=8, forks=2, fork_at=0.5)
-    torch.manual_seed(0)
-    single = small_cvae()
-    train_cvae(single, synthetic_utterances(), "face", CVAETrainConfig(steps=40, chunks=2, chunk_frames=8),
-               tmp_path / "single.pt", log=lambda m: None)
-    torch.manual_seed(0)
-    forked = small_cvae()
-    train_cvae(forked, synthetic_utterances(), "face", cfg, tmp_path / "soup.pt", log=lambda m: None)
-    fork0 = torch.load(tmp_path / "soup.pt", weights_only=True)
-    fork1 = torch.load(tmp_path / "soup.fork1.pt", weights_only=True)
-    point = torch.load(tmp_path / "soup.fork_point.pt", weights_only=True)
-    assert fork0["step"] == fork1["step"] == 40 and point["step"] == 20
-    for k, v in forked.state_dict().items():
-        assert torch.allclose(fork0["model"][k], single.state_dict()[k], atol=1e-6), k
-        assert torch.allclose(v, (fork0["model"][k] + fork1["model"][k]) / 2, atol=1e-6), k
-    moved = [k for k in fork0["model"] if not torch.allclose(fork0["model"][k], fork1["model"][k])]
-    assert moved, "fork 1 should have drawn other batches than fork 0"
-    again = small_cvae()
-    train_cvae(again, synthetic_utterances(), "face", cfg, tmp_path / "soup.pt", log=lambda m: None)
-    for (k, a), b in zip(forked.state_dict().items(), again.state_dict().values()):
-        assert torch.equal(a, b), k
-
-
 def test_face_mesh2rig_learns_a_linear_rig(tmp_path):
     rng = np.random.default_rng(0)
     rig = rng.uniform(0, 1, size=(2000, 5)).astype(np.float32)

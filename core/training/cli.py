@@ -59,7 +59,6 @@ FACE_STEPS = 10000  # the bundled model's: 58 min at 2.7-3.0 steps/s of FACE_CHU
 #                    of 8 chunks did no better
 FACE_CHUNKS = 12  # chunks of 16 frames per face cVAE step (8 for the tongue): 10,000 steps of 8 drew
 #                  1.3M frames from a corpus of 0.8M: more speech per step, not more steps
-FACE_FORKS = 1  # face cVAE runs split at CVAETrainConfig.fork_at and averaged (`train_cvae`)
 LIP_WEIGHT = 3.0  # the face cVAE's lip-gap distance against its mesh NLL. Whole runs, held-out TTS / real
 #                   English / queen closure F1: 1.5 gave 0.702 / 0.560 / 0.271, 3 0.699 / 0.595 / 0.328,
 #                   5 0.709 / 0.548 / 0.348 (one seed each; weight 3 with seed 1 gave 0.646 / 0.596 / 0.317)
@@ -196,8 +195,6 @@ def main(argv: list[str] | None = None) -> None:
                     help="real speech (silver) as SOURCE:MINUTES,... (queen: English, fillets: Dutch)")
     ap.add_argument("--out", type=Path, default=None, help="bundle folder to write (default WORK/bundle)")
     ap.add_argument("--face-steps", type=int, default=FACE_STEPS)
-    ap.add_argument("--face-forks", type=int, default=FACE_FORKS,
-                    help="face cVAE forks from 60%% of the steps on, their weights averaged at the end")
     ap.add_argument("--tongue-steps", type=int, default=2000)
     ap.add_argument("--m2r-steps", type=int, default=Mesh2RigTrainConfig.steps)
     ap.add_argument("--sigma", type=float, default=Mesh2RigTrainConfig.sigma, help="Mesh2Rig input noise")
@@ -230,8 +227,7 @@ def main(argv: list[str] | None = None) -> None:
     data = load_corpus(corpus_dir, cvae_config(args.front_end, 1))
     log(f"loaded {len(data.train)} training and {len(data.val)} held-out utterances")
     face_cfg = CVAETrainConfig(steps=args.face_steps, chunks=FACE_CHUNKS, seed=args.seed, lip_weight=args.lip_weight,
-                               kl_weight=args.kl_weight, gold_share=batch_gold_share(args.gold_share, data.train),
-                               forks=args.face_forks)
+                               kl_weight=args.kl_weight, gold_share=batch_gold_share(args.gold_share, data.train))
     tongue_cfg = CVAETrainConfig(steps=args.tongue_steps, seed=args.seed)
     m2r_cfg = Mesh2RigTrainConfig(steps=args.m2r_steps, sigma=args.sigma, seed=args.seed)
     face, tongue, m2r, summary = train_networks(data, args.work / "checkpoints", args.front_end, face_cfg,

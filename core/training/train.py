@@ -7,7 +7,6 @@ and resumes from its last checkpoint, so a killed run continues where it stopped
 from __future__ import annotations
 
 import math
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,8 +38,6 @@ class CVAETrainConfig:
     checkpoint_s: float = 120.0
     observation_var: float = 0.5  # fixed variance of the Gaussian likelihood (Eq. 4), normalized units
     seed: int = 0
-    forks: int = 1         # runs that share the steps before fork_at and are averaged at the end (`train_cvae`)
-    fork_at: float = 0.6   # share of the steps before the forks part
 
 
 @dataclass
@@ -297,52 +294,11 @@ def train_cvae(model: CVAE, utts: list[Utterance], target: str, cfg: CVAETrainCo
                lip_loss: LipGapLoss | None = None) -> list[float]:
     """Train (or resume) a cVAE on `target` ("face" or "tongue") offsets; returns the loss history.
 
-    With cfg.forks > 1 the run splits at cfg.fork_at: fork 0 goes on as a single run would, each other
-    fork goes on from the same weights and optimizer with its own data stream, and the model ends as the
-    mean of the forks' weights. Runs of one recipe differ by as much as the recipe changes tried on
-    them; forks from a shared start stay in one basin, so their mean is one network (no inference cost)
-    with part of that noise averaged out. Each fork checkpoints and resumes on its own.
-
     Under torchrun each rank draws cfg.chunks chunks per step (global batch: world size x chunks),
     rank 0 logs and checkpoints, and the history is this rank's own loss.
     """
-    utts, ckpt_path = [u for u in utts if u.has(target)], Path(ckpt_path)
-    fork_step = int(cfg.steps * cfg.fork_at) if cfg.forks > 1 else None
-    fork_point = ckpt_path.with_name(f"{ckpt_path.stem}.fork_point{ckpt_path.suffix}")
+    utts = [u for u in utts if u.has(target)]
     rng, opt, ckpt, start = _start_or_resume(model, cfg.lr, cfg.seed, ckpt_path, cfg.checkpoint_s)
-    history = _train_steps(model, utts, target, cfg, rng, opt, ckpt, start, normal_loss, lip_loss, log, name,
-                           Checkpoint(fork_point) if fork_step else None, fork_step)
-    if fork_step is None:
-        return history
-    paths = [ckpt_path]
-    for fork in range(1, cfg.forks):
-        path = ckpt_path.with_name(f"{ckpt_path.stem}.fork{fork}{ckpt_path.suffix}")
-        fresh = not path.is_file()
-        if fresh and distributed()[0] == 0:
-            shutil.copyfile(fork_point, path)
-        if distributed()[1] > 1:
-            dist.barrier()
-        seed = cfg.seed + 1000 * fork
-        rng, opt, ckpt, start = _start_or_resume(model, cfg.lr, seed, path, cfg.checkpoint_s)
-        if fresh:  # the fork point holds fork 0's streams: this fork draws its own from here on
-            rank, world = distributed()
-            rng = np.random.default_rng(seed * world + rank)
-            torch.manual_seed(seed * world + rank)
-        history += _train_steps(model, utts, target, cfg, rng, opt, ckpt, start, normal_loss, lip_loss, log,
-                                f"{name} fork {fork}")
-        paths.append(path)
-    states = [torch.load(p, weights_only=True)["model"] for p in paths]
-    model.load_state_dict({k: torch.stack([s[k].float() for s in states]).mean(0).to(v.dtype) if v.is_floating_point()
-                           else v for k, v in states[0].items()})
-    model.eval()
-    return history
-
-
-def _train_steps(model: CVAE, utts: list[Utterance], target: str, cfg: CVAETrainConfig, rng: np.random.Generator,
-                 opt: torch.optim.Optimizer, ckpt: Checkpoint, start: int, normal_loss: NormalLoss | None,
-                 lip_loss: LipGapLoss | None, log: Log, name: str, fork_ckpt: Checkpoint | None = None,
-                 fork_step: int | None = None) -> list[float]:
-    """Steps start .. cfg.steps of one run (or fork), saving a copy of the state at fork_step to fork_ckpt."""
     objective = _parallel(_CVAEObjective(model))
     progress = Progress(name, cfg.steps, start, _rank0(log))
     history: list[float] = []
@@ -357,8 +313,6 @@ def _train_steps(model: CVAE, utts: list[Utterance], target: str, cfg: CVAETrain
         opt.step()
         history.append(float(losses["loss"].detach()))
         progress.update(step + 1, {k: float(v.detach()) for k, v in losses.items()})
-        if fork_ckpt is not None and step + 1 == fork_step:  # first: a resume from fork_step finds it
-            fork_ckpt.maybe_save(model, opt, step + 1, _rng_state(rng), force=True)
         ckpt.maybe_save(model, opt, step + 1, _rng_state(rng), force=step + 1 == cfg.steps)
     model.eval()
     return history
