@@ -373,24 +373,3 @@ def test_joined_lines_are_training_lines_back_to_back_resting_in_the_pause(tmp_p
             assert gap[1] - gap[0] >= joined.PAUSE_S[0] - 1e-6
             mid = int((gap[0] + gap[1]) / 2 * 30)
             assert np.abs(z["face"][mid]).max() < 0.05  # the face rests in the pause
-
-
-def test_reheard_lines_are_clean_training_lines_degraded_with_their_labels(tmp_path):
-    from voice2face.core.corpus import reheard
-    index = corpus.build(tmp_path, minutes=0.4, seed=0, engines=("espeak",))
-    made = [u for u in index["utterances"] if u.get("reheard")]
-    sources = {u["id"]: u for u in index["utterances"] if not u.get("reheard")}
-    assert made and len(made) == len(reheard.sources(list(sources.values())))
-    for u in made:
-        src = sources[u["id"].removeprefix("reheard-")]
-        assert src["split"] == "train" and not src["augmented"] and u["augmented"]
-        assert (u["speaker"], u["duration_s"], u["quality"]) == (src["speaker"], src["duration_s"], src["quality"])
-        x, _ = sf.read(tmp_path / "utt" / f"{u['id']}.wav", dtype="float32")
-        y, _ = sf.read(tmp_path / "utt" / f"{src['id']}.wav", dtype="float32")
-        assert len(x) == len(y) and np.abs(x - y).max() > 1e-3  # the same length, other audio
-        with np.load(tmp_path / "utt" / f"{u['id']}.npz") as a, np.load(tmp_path / "utt" / f"{src['id']}.npz") as b:
-            assert all(np.array_equal(a[k], b[k]) for k in ("phones", "phones_start", "face", "tongue", "text"))
-            assert json.loads(str(a["augment"]))["reheard"] == src["id"]
-    mtimes = {p: p.stat().st_mtime_ns for p in (tmp_path / "utt").iterdir()}
-    assert reheard.add_reheard(tmp_path, list(sources.values())) == made  # resumed: nothing rewritten
-    assert {p: p.stat().st_mtime_ns for p in (tmp_path / "utt").iterdir()} == mtimes

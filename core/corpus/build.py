@@ -20,9 +20,7 @@ times scaled with it). The performance (`performance.perform` in the line's Styl
 speakers always neutral, the others a fresh Style per line; the clean audio's loudness) is
 computed from the clean audio; then a share of utterances gets recording conditions
 (`augment.augment`: EQ, band-limit, reverb, noise, gain; timings unchanged), and that is the wav
-written (the npz's `augment` holds its parameters as json, "{}" when clean). Training lines are also
-joined back to back (core/corpus/joined.py), and every clean one is heard once more through recording
-conditions (core/corpus/reheard.py). A TTS speaker is a
+written (the npz's `augment` holds its parameters as json, "{}" when clean). A TTS speaker is a
 (voice, variant, pitch, rate) setting, a real one an actor or character. Whole speakers are held
 out for validation. Resumable: finished utterances (wav + npz) are skipped; files are written
 atomically.
@@ -604,11 +602,9 @@ def build(out: Path, minutes: float, seed: int = 0, jobs: int = 2,
             print(f"[corpus] {done_s / 60:.1f}/{minutes:.1f} min, {len(entries)} utts, "
                   f"{elapsed:.0f} s elapsed, ~{left:.0f} s left", flush=True)
     real_speakers, real_entries = add_real_speech(out, real or {}, seed, augment_share)
-    from .joined import add_joined  # they build on this module's lines
-    from .reheard import add_reheard
+    from .joined import add_joined  # it builds on this module's lines
     entries += real_entries
     entries += add_joined(out, entries, seed)
-    entries += add_reheard(out, entries)
     entries.sort(key=lambda e: e["id"])
     return write_index(out, speakers + real_speakers, entries, seed, engines, augment_share)
 
