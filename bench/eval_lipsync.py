@@ -1,13 +1,15 @@
 """Lip-sync numbers of a model bundle on the held-out sets (DESIGN.md "How we measure", paper 4.2.1).
 
     python bench/eval_lipsync.py [--bundle DIR] [--preset neutral] [--sets tts,real,queen] [--full] [--untrained]
-                                 [--lip-seals english_words] [--transcripts] [--join S]
+                                 [--lip-seals english_words] [--transcripts] [--join S] [--gain DB]
 
 By default the TTS set is its quick fifth (every sentence once, the five flite voices taking turns:
 about 4 min of audio, under 2 min on 2 cores); --full runs all 300 clips (every voice speaks every
 sentence, about 20 min of audio). The other sets always run whole. `--join S` scores long lines: each
 speaker's clips are joined, in order, into lines of at least S seconds (a 60 s line is what the speed
-target is set on; the speech encoder cuts such audio into pieces, `speech_encoder.pieces`).
+target is set on; the speech encoder cuts such audio into pieces, `speech_encoder.pieces`). `--gain DB`
+scores every clip recorded DB louder or quieter (a quiet microphone is -30 or less): the ground truth follows
+loudness relative to the line's own, so only what the model hears changes.
 
 For each set (bench/eval_sets.py: held-out flite voices with exact timings; real read English
 force-aligned by pocketsphinx; the 11 kHz cartoonish voice acting of Flight of the Amazon Queen's
@@ -30,7 +32,7 @@ from __future__ import annotations
 import argparse
 import time
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -219,6 +221,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     ap.add_argument("--join", type=float, default=0.0, help="score lines of at least this many seconds, each "
                     "speaker's clips joined in order (0: every clip alone)")
+    ap.add_argument("--gain", type=float, default=0.0, help="dB added to every clip's level before the model "
+                    "hears it (the sets are recorded at -39 to -7 dBFS of speech)")
     args = ap.parse_args(argv)
     if args.join and args.transcripts:
         raise SystemExit("--join and --transcripts do not go together: a joined line's text is not aligned as one")
@@ -238,7 +242,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"model: {source}, preset {args.preset}, lip seals {'transcripts, else ' if args.transcripts else ''}"
           f"{args.lip_seals}, "
           f"TTS set {'full' if args.full else 'quick (--full for all)'}"
-          + (f", clips joined into lines of {args.join:g} s or more" if args.join else ""))
+          + (f", clips joined into lines of {args.join:g} s or more" if args.join else "")
+          + (f", every clip {args.gain:+g} dB" if args.gain else ""))
     gen_total, audio_total = 0.0, 0.0
     for name in [s.strip() for s in args.sets.split(",") if s.strip()]:
         t0 = time.perf_counter()
@@ -247,6 +252,8 @@ def main(argv: list[str] | None = None) -> None:
             items = eval_sets.quick_subset(items)
         if args.join:
             items = joined(items, args.join)
+        if args.gain:
+            items = [replace(it, samples=it.samples * np.float32(10 ** (args.gain / 20))) for it in items]
         load_s = time.perf_counter() - t0
         rows, gen_s, refused = evaluate_set(model, style, items, args.lip_seals, args.transcripts)
         gen_total += gen_s

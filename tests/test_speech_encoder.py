@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 from voice2face.core.runtime import features, speech_encoder
-from voice2face.core.runtime.audio import SAMPLE_RATE
+from voice2face.core.runtime.audio import SAMPLE_RATE, active_power
 from voice2face.core.runtime.inference import raw_speech_inputs
 from voice2face.core.runtime.models import encoder_config
 
@@ -139,3 +139,23 @@ def test_an_encoder_cut_below_its_last_layer_is_its_file_less_the_upper_layers()
     x = _speechlike(1.5)
     lower, last = speech_encoder.encode(x, "whisper-base-l3"), speech_encoder.encode(x, "whisper-base")
     assert lower.shape == last.shape and np.abs(lower - last).mean() > 0.1
+
+
+def _at_level(x: np.ndarray, db: float) -> np.ndarray:
+    return (x * np.sqrt(10 ** (db / 10) / active_power(x))).astype(np.float32)
+
+
+def test_speech_inside_the_level_range_is_heard_as_it_is_and_quieter_at_its_floor():
+    x = _speechlike(3.0, seed=3)
+    lo, hi = speech_encoder.LEVEL_RANGE_DB
+    assert speech_encoder.level_gain(_at_level(x, lo + 1)) == 1.0 == speech_encoder.level_gain(_at_level(x, hi - 1))
+
+    def heard_apart(a: float, b: float) -> float:  # mean |difference| of the frames (int8 rounding: about 0.015)
+        return float(np.abs(speech_encoder.encode(_at_level(x, a)) - speech_encoder.encode(_at_level(x, b))).mean())
+    assert heard_apart(lo - 25, lo) < 0.03 and heard_apart(hi + 6, hi) < 0.03
+    assert heard_apart(lo + 10, lo) > 0.1  # inside the range the level is still heard
+
+
+def test_near_silence_is_not_lifted_into_speech():
+    x = _at_level(_speechlike(2.0), -110.0)
+    assert speech_encoder.level_gain(x) == pytest.approx(10 ** (speech_encoder.MAX_LIFT_DB / 20))

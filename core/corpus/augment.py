@@ -18,23 +18,13 @@ from __future__ import annotations
 import numpy as np
 from scipy import signal
 
+from ..runtime.audio import active_power
+
 SNR_DB = (15.0, 40.0)
 RT60_S = (0.1, 0.5)
 GAIN_DB = (-12.0, 12.0)
 NOISES = ("white", "pink", "brown", "speech", "babble")
 PEAK = 0.98
-
-
-def active_power(x: np.ndarray, sr: int, win_s: float = 0.02) -> float:
-    """Mean power of the speech-active part: 20 ms windows within 35 dB of the loudest (SNR reference)."""
-    x = np.asarray(x, np.float64)
-    win = max(1, int(win_s * sr))
-    n = len(x) // win
-    if n == 0:
-        return float(np.mean(x * x) + 1e-20)
-    p = np.mean(x[: n * win].reshape(n, win) ** 2, axis=1)
-    active = p >= p.max() * 10 ** (-35 / 10)
-    return float(np.mean(p[active]) + 1e-20)
 
 
 def snr_db(clean: np.ndarray, noise: np.ndarray, sr: int) -> float:

@@ -21,6 +21,12 @@ line, rounded up to whole seconds: a 3 s line pays for 4 s, not 30. Longer audio
 encoded as a line of its own: the corpus' lines are 1-10 s, so every window the model hears is one like
 those it learnt on, nothing is encoded twice, and short windows cost less per second than 30 s ones
 (`bench/encoder_windows.py`; overlapping 10 s windows cost 1.4x the audio).
+
+The level: Whisper's log-mel is not level-normalized, and the training lines' speech lies at -38.6 to -7.7
+dBFS, so a quiet recording was heard worse (every clip 40 dB quieter, `bench/eval_lipsync.py --gain -40`:
+real English F1 0.759 against 0.814). Audio whose speech level lies outside LEVEL_RANGE_DB is scaled, as a
+whole, to the nearer bound; inside it (every training line) nothing changes, so the corpus' cached frames
+and the bundle trained on them stay valid.
 """
 from __future__ import annotations
 
@@ -37,7 +43,7 @@ from typing import Callable
 
 import numpy as np
 
-from .audio import SAMPLE_RATE
+from .audio import SAMPLE_RATE, active_power
 from .features import mel_triangles
 
 N_FFT = 400
@@ -48,6 +54,8 @@ MAX_WINDOW = 10 * SAMPLE_RATE // MEL_HOP  # log-mel frames of the longest window
 LEAD_S = 0.32  # silence before (and after) the audio: the first and last frames' windows exist
 MIN_PIECE_S = 4.0  # the shortest piece long audio is cut into
 QUIET_S = 0.2  # the span whose loudness decides where long audio is cut
+LEVEL_RANGE_DB = (-40.0, -6.0)  # speech levels (dBFS, `audio.active_power`) heard as they are: the corpus' lie inside
+MAX_LIFT_DB = 40.0  # near-silence is not lifted into speech: no quiet recording needs more
 
 
 @dataclass(frozen=True)
@@ -223,6 +231,13 @@ def pieces(samples: np.ndarray) -> list[tuple[int, int]]:
     return [(a * HOP, b * HOP if b < m else n) for a, b in zip(cuts, cuts[1:] + [m + 1])]
 
 
+def level_gain(samples: np.ndarray) -> float:
+    """The factor that brings the audio's speech level into LEVEL_RANGE_DB: 1 inside it."""
+    level = 10 * math.log10(active_power(samples))
+    lo, hi = LEVEL_RANGE_DB
+    return 10 ** (min(min(max(level, lo), hi) - level, MAX_LIFT_DB) / 20)
+
+
 def _encode_piece(model, samples: np.ndarray) -> np.ndarray:
     """Encoder frames of one piece of audio in one window, LEAD_S of silence added before and after."""
     import ctranslate2
@@ -239,16 +254,18 @@ def _encode_piece(model, samples: np.ndarray) -> np.ndarray:
 def encode(samples: np.ndarray, name: str = DEFAULT_ENCODER,
            on_window: Callable[[int, int], None] | None = None) -> np.ndarray:
     """(lead_frames() + len(samples) // 320 + lead_frames(), dim) float32 encoder frames: frame lead_frames() + i
-    is audio time i * 20 ms. Silence of LEAD_S is added before and after the audio (and each of its `pieces`).
+    is audio time i * 20 ms. Silence of LEAD_S is added before and after the audio (and each of its `pieces`);
+    audio outside LEVEL_RANGE_DB is heard at the nearer bound (`level_gain`, one factor for the whole line).
 
     `on_window(done, total)` is called after each window: a long line's progress, and the place to stop
     it (an exception it raises ends the encoding)."""
     model = load_encoder(name)
     cut = pieces(samples)
     lead = lead_frames()
+    gain = np.float32(level_gain(samples))
     out = np.empty((2 * lead + len(samples) // HOP, ENCODERS[name].dim), np.float32)
     for i, (a, b) in enumerate(cut):
-        frames = _encode_piece(model, samples[a:b])
+        frames = _encode_piece(model, samples[a:b] if gain == 1 else samples[a:b] * gain)
         first = 0 if i == 0 else lead  # the first piece's lead is the audio's; the others' are dropped
         last = len(frames) if i == len(cut) - 1 else lead + (b - a) // HOP
         out[a // HOP + first:a // HOP + last] = frames[first:last]
