@@ -8,8 +8,8 @@ about 4 min of audio, under 2 min on 2 cores); --full runs all 300 clips (every 
 sentence, about 20 min of audio). The other sets always run whole. `--join S` scores long lines: each
 speaker's clips are joined, in order, into lines of at least S seconds (a 60 s line is what the speed
 target is set on; the speech encoder cuts such audio into pieces, `speech_encoder.pieces`). `--gain DB`
-scores every clip recorded DB louder or quieter (a quiet microphone is -30 or less): the ground truth follows
-loudness relative to the line's own, so only what the model hears changes.
+scores every clip recorded DB louder or quieter: the ground truth follows loudness relative to the line's
+own, so only what the model hears changes.
 
 For each set (bench/eval_sets.py: held-out flite voices with exact timings; real read English
 force-aligned by pocketsphinx; the 11 kHz cartoonish voice acting of Flight of the Amazon Queen's

@@ -43,7 +43,7 @@ from typing import Callable
 
 import numpy as np
 
-from .audio import SAMPLE_RATE, active_power
+from .audio import SAMPLE_RATE, active_power, window_power
 from .features import mel_triangles
 
 N_FFT = 400
@@ -210,10 +210,7 @@ def pieces(samples: np.ndarray) -> list[tuple[int, int]]:
     if n <= max_piece():
         return [(0, n)]
     m = n // HOP
-    frames = np.asarray(samples[:m * HOP], np.float32).reshape(m, HOP)
-    energy = np.empty(m, np.float64)
-    for lo in range(0, m, MEL_CHUNK):  # in blocks: an hour's samples in float64 would be half a GB
-        energy[lo:lo + MEL_CHUNK] = (frames[lo:lo + MEL_CHUNK].astype(np.float64) ** 2).mean(1)
+    energy = window_power(np.asarray(samples, np.float32), HOP)
     k = max(1, round(QUIET_S * SAMPLE_RATE / HOP))
     quiet = np.convolve(energy, np.ones(k) / k, mode="same")
     longest, shortest = max_piece() // HOP, round(MIN_PIECE_S * SAMPLE_RATE / HOP)
@@ -234,8 +231,8 @@ def pieces(samples: np.ndarray) -> list[tuple[int, int]]:
 def level_gain(samples: np.ndarray) -> float:
     """The factor that brings the audio's speech level into LEVEL_RANGE_DB: 1 inside it."""
     level = 10 * math.log10(active_power(samples))
-    lo, hi = LEVEL_RANGE_DB
-    return 10 ** (min(min(max(level, lo), hi) - level, MAX_LIFT_DB) / 20)
+    change = float(np.clip(level, *LEVEL_RANGE_DB)) - level
+    return 10 ** (min(change, MAX_LIFT_DB) / 20)
 
 
 def _encode_piece(model, samples: np.ndarray) -> np.ndarray:
@@ -265,7 +262,7 @@ def encode(samples: np.ndarray, name: str = DEFAULT_ENCODER,
     gain = np.float32(level_gain(samples))
     out = np.empty((2 * lead + len(samples) // HOP, ENCODERS[name].dim), np.float32)
     for i, (a, b) in enumerate(cut):
-        frames = _encode_piece(model, samples[a:b] if gain == 1 else samples[a:b] * gain)
+        frames = _encode_piece(model, samples[a:b] * gain)  # times 1.0 inside the range: the same samples
         first = 0 if i == 0 else lead  # the first piece's lead is the audio's; the others' are dropped
         last = len(frames) if i == len(cut) - 1 else lead + (b - a) // HOP
         out[a // HOP + first:a // HOP + last] = frames[first:last]
