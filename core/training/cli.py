@@ -64,6 +64,7 @@ LIP_WEIGHT = 3.0  # the face cVAE's lip-gap distance against its mesh NLL. Whole
 #                   5 0.709 / 0.548 / 0.348 (one seed each; weight 3 with seed 1 gave 0.646 / 0.596 / 0.317)
 LABIODENTAL_WEIGHT = 3.0  # what an /f v/ frame counts in the lip-gap loss: the bundle of a9832c0 closed the lips
 #                          on 11.5% of the langs set's /f v/ frames, /v/ heard as /b/ (on training voices too)
+BILABIAL_WEIGHT = 2.0  # what a /p b m/ frame counts there: with /f v/ at 3 alone, fewer /p b m/ closed
 GOLD_SHARE = 0.6  # of the face cVAE's batch frames: silver (its closures lagged and undershot) is 60% of
 #                   the corpus, and as it was, the gold closures came out as a slit
 
@@ -201,6 +202,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--m2r-steps", type=int, default=Mesh2RigTrainConfig.steps)
     ap.add_argument("--sigma", type=float, default=Mesh2RigTrainConfig.sigma, help="Mesh2Rig input noise")
     ap.add_argument("--lip-weight", type=float, default=LIP_WEIGHT, help="weight of the face cVAE's lip-gap loss")
+    ap.add_argument("--bilabial-weight", type=float, default=BILABIAL_WEIGHT,
+                    help="what a /p b m/ frame counts in the face cVAE's lip-gap loss (1: as any frame)")
     ap.add_argument("--labiodental-weight", type=float, default=LABIODENTAL_WEIGHT,
                     help="what an /f v/ frame counts in the face cVAE's lip-gap loss (1: as any frame)")
     ap.add_argument("--kl-weight", type=float, default=CVAETrainConfig.kl_weight,
@@ -231,7 +234,8 @@ def main(argv: list[str] | None = None) -> None:
     data = load_corpus(corpus_dir, cvae_config(args.front_end, 1))
     log(f"loaded {len(data.train)} training and {len(data.val)} held-out utterances")
     face_cfg = CVAETrainConfig(steps=args.face_steps, chunks=FACE_CHUNKS, seed=args.seed, lip_weight=args.lip_weight,
-                               labiodental_weight=args.labiodental_weight, kl_weight=args.kl_weight,
+                               bilabial_weight=args.bilabial_weight, labiodental_weight=args.labiodental_weight,
+                               kl_weight=args.kl_weight,
                                gold_share=batch_gold_share(args.gold_share, data.train))
     tongue_cfg = CVAETrainConfig(steps=args.tongue_steps, seed=args.seed)
     m2r_cfg = Mesh2RigTrainConfig(steps=args.m2r_steps, sigma=args.sigma, seed=args.seed)

@@ -32,7 +32,7 @@ class Utterance:
     face_rig: np.ndarray          # (n_frames, P) rig curves (for silver: degraded, mesh use only)
     tongue_rig: np.ndarray | None  # (n_frames, Pt), None where the utterance has no tongue
     bilabial_times: np.ndarray     # centres (s) of the utterance's /p b m/ segments
-    labiodental: np.ndarray | None = None  # (n_frames,) bool: frame inside an /f v/ segment (None: none known)
+    labial: np.ndarray | None = None  # (n_frames,) int8: 1 inside /p b m/, 2 inside /f v/, else 0 (None: unknown)
     face: np.ndarray | None = None    # (n_frames, D) normalized face offsets where stored; else see `offsets`
     tongue: np.ndarray | None = None  # (n_frames, Dt) normalized tongue offsets, set by `load_corpus`
     face_scale: float = 1.0           # divides the face offsets computed from face_rig (`load_corpus` sets it)
@@ -128,7 +128,8 @@ def load_utterance(npz_path: Path, cfg: CVAEConfig) -> Utterance:
         feats=feats.astype(np.float32), windows=windows,
         face_rig=face_rig, tongue_rig=data["tongue"].astype(np.float32) if has_tongue else None,
         bilabial_times=np.array([(s + e) / 2 for s, e, p in segments if p in BILABIALS]),
-        labiodental=metrics.phone_frames(segments, n, LABIODENTALS),
+        labial=(metrics.phone_frames(segments, n, BILABIALS) + 2 * metrics.phone_frames(segments, n, LABIODENTALS)
+                ).astype(np.int8),
     )
 
 

@@ -34,7 +34,8 @@ class CVAETrainConfig:
     kl_weight: float = 0.01     # per nat, against the per-dimension MSE: keeps z to style, not phones
     normal_weight: float = 1.0  # vertex-normal cosine loss (Eq. 6)
     lip_weight: float = 0.0     # lip-gap loss (`LipGapLoss`); the face cVAE trains with LIP_WEIGHT
-    labiodental_weight: float = 1.0  # what an /f v/ frame counts in the lip-gap loss, against 1 for the others
+    bilabial_weight: float = 1.0     # what a /p b m/ frame counts in the lip-gap loss, against 1 for the others
+    labiodental_weight: float = 1.0  # what an /f v/ frame counts there
     gold_share: float | None = None  # share of gold frames per batch (None: as the corpus has them)
     checkpoint_s: float = 120.0
     observation_var: float = 0.5  # fixed variance of the Gaussian likelihood (Eq. 4), normalized units
@@ -51,10 +52,11 @@ class Batch:
 
 
 def sample_batch(utts: list[Utterance], target: str, rng: np.random.Generator, chunks: int, frames: int,
-                 gold_share: float | None = None, labiodental_weight: float = 1.0) -> Batch:
+                 gold_share: float | None = None, labial_weights: tuple[float, float] = (1.0, 1.0)) -> Batch:
     """Random chunks of consecutive frames, utterances drawn in proportion to their length; with
     gold_share, that share of the frames drawn from gold utterances (the rest from silver) however
-    the corpus divides its minutes. Frames inside /f v/ weigh labiodental_weight in the lip-gap loss."""
+    the corpus divides its minutes. Frames inside /p b m/ and /f v/ weigh labial_weights in the lip-gap loss."""
+    frame_weight = np.array([1.0, *labial_weights], np.float32)
     usable = [u for u in utts if u.n_frames >= frames + 2]
     weights = np.array([u.n_frames for u in usable], np.float64)
     if gold_share is not None:
@@ -73,8 +75,8 @@ def sample_batch(utts: list[Utterance], target: str, rng: np.random.Generator, c
         wins.append(w - lo)
         tgts.append(u.offsets(target, t0, frames + 2))
         qual.append(u.quality)
-        lab = u.labiodental[t0:t0 + frames + 2] if u.labiodental is not None else np.zeros(frames + 2, bool)
-        lipw.append(np.where(lab, labiodental_weight, 1.0).astype(np.float32))
+        lipw.append(frame_weight[u.labial[t0:t0 + frames + 2]] if u.labial is not None
+                    else np.ones(frames + 2, np.float32))
     n_bins = max(len(f) for f in feats)
     feats = [np.pad(f, ((0, n_bins - len(f)), (0, 0))) for f in feats]
     return Batch(torch.from_numpy(np.stack(feats)), torch.from_numpy(np.stack(wins)).long(),
@@ -124,7 +126,8 @@ class LipGapLoss:
     error is least at a half-closed slit (the mean of shut and open), the distance nearer the more
     likely of the two. At 3,424 steps the distance (weight 0.5) gave held-out TTS closure F1 0.495
     where the square gave 0.438 (weight 1.0) and 0.333 (weight 0.1).
-    Frames can weigh more than others: /f v/ sound most like /b/ but keep the lips apart.
+    Frames can weigh more than others: those where the lips meet (/p b m/), and /f v/, which sound
+    most like /b/ but keep the lips apart.
     """
 
     EPS = 1e-8  # under the square root: a finite gradient where the gaps agree exactly
@@ -312,7 +315,8 @@ def train_cvae(model: CVAE, utts: list[Utterance], target: str, cfg: CVAETrainCo
     model.train()
     for step in range(start, cfg.steps):
         _cosine_lr(opt, cfg.lr, step, cfg.steps)
-        batch = sample_batch(utts, target, rng, cfg.chunks, cfg.chunk_frames, cfg.gold_share, cfg.labiodental_weight)
+        batch = sample_batch(utts, target, rng, cfg.chunks, cfg.chunk_frames, cfg.gold_share,
+                             (cfg.bilabial_weight, cfg.labiodental_weight))
         losses = objective(batch, cfg, normal_loss, lip_loss)
         opt.zero_grad()
         losses["loss"].backward()
