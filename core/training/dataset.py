@@ -15,8 +15,7 @@ from ..runtime import audio, features, speech_encoder
 from ..runtime.files import write_atomic
 from ..runtime.inference import raw_speech_inputs
 from ..runtime.models import GOLD, CVAEConfig
-from ..runtime.phones import BILABIALS, LABIODENTALS
-from . import metrics
+from ..runtime.phones import BILABIALS
 
 QUALITY = {"gold": 0, "silver": 1}
 assert QUALITY["gold"] == GOLD
@@ -32,7 +31,6 @@ class Utterance:
     face_rig: np.ndarray          # (n_frames, P) rig curves (for silver: degraded, mesh use only)
     tongue_rig: np.ndarray | None  # (n_frames, Pt), None where the utterance has no tongue
     bilabial_times: np.ndarray     # centres (s) of the utterance's /p b m/ segments
-    labial: np.ndarray | None = None  # (n_frames,) int8: 1 inside /p b m/, 2 inside /f v/, else 0 (None: unknown)
     face: np.ndarray | None = None    # (n_frames, D) normalized face offsets where stored; else see `offsets`
     tongue: np.ndarray | None = None  # (n_frames, Dt) normalized tongue offsets, set by `load_corpus`
     face_scale: float = 1.0           # divides the face offsets computed from face_rig (`load_corpus` sets it)
@@ -122,14 +120,12 @@ def load_utterance(npz_path: Path, cfg: CVAEConfig) -> Utterance:
     if len(face_rig) != n:
         raise ValueError(f"{npz_path}: {len(face_rig)} face frames but the audio has {n}")
     has_tongue = bool(data["has_tongue"]) if "has_tongue" in data else True
-    segments = list(zip(data["phones_start"], data["phones_end"], data["phones"]))
     return Utterance(
         uid=npz_path.stem, speaker=str(data["speaker"]), quality=QUALITY[str(data["quality"])],
         feats=feats.astype(np.float32), windows=windows,
         face_rig=face_rig, tongue_rig=data["tongue"].astype(np.float32) if has_tongue else None,
-        bilabial_times=np.array([(s + e) / 2 for s, e, p in segments if p in BILABIALS]),
-        labial=(metrics.phone_frames(segments, n, BILABIALS) + 2 * metrics.phone_frames(segments, n, LABIODENTALS)
-                ).astype(np.int8),
+        bilabial_times=np.array([(s + e) / 2 for s, e, p in zip(data["phones_start"], data["phones_end"],
+                                                                 data["phones"]) if p in BILABIALS]),
     )
 
 

@@ -34,8 +34,6 @@ class CVAETrainConfig:
     kl_weight: float = 0.01     # per nat, against the per-dimension MSE: keeps z to style, not phones
     normal_weight: float = 1.0  # vertex-normal cosine loss (Eq. 6)
     lip_weight: float = 0.0     # lip-gap loss (`LipGapLoss`); the face cVAE trains with LIP_WEIGHT
-    bilabial_weight: float = 1.0     # what a /p b m/ frame counts in the lip-gap loss, against 1 for the others
-    labiodental_weight: float = 1.0  # what an /f v/ frame counts there
     gold_share: float | None = None  # share of gold frames per batch (None: as the corpus has them)
     checkpoint_s: float = 120.0
     observation_var: float = 0.5  # fixed variance of the Gaussian likelihood (Eq. 4), normalized units
@@ -48,15 +46,13 @@ class Batch:
     windows: torch.Tensor  # (U, L + 4, 64) bin indices into feats for frames t0-2 .. t0+L+1
     targets: torch.Tensor  # (U, L + 2, D) normalized offsets of frames t0 .. t0+L+1
     quality: torch.Tensor  # (U,)
-    lip_weights: torch.Tensor  # (U, L + 2) each target frame's weight in the lip-gap loss
 
 
 def sample_batch(utts: list[Utterance], target: str, rng: np.random.Generator, chunks: int, frames: int,
-                 gold_share: float | None = None, labial_weights: tuple[float, float] = (1.0, 1.0)) -> Batch:
+                 gold_share: float | None = None) -> Batch:
     """Random chunks of consecutive frames, utterances drawn in proportion to their length; with
     gold_share, that share of the frames drawn from gold utterances (the rest from silver) however
-    the corpus divides its minutes. Frames inside /p b m/ and /f v/ weigh labial_weights in the lip-gap loss."""
-    frame_weight = np.array([1.0, *labial_weights], np.float32)
+    the corpus divides its minutes."""
     usable = [u for u in utts if u.n_frames >= frames + 2]
     weights = np.array([u.n_frames for u in usable], np.float64)
     if gold_share is not None:
@@ -65,7 +61,7 @@ def sample_batch(utts: list[Utterance], target: str, rng: np.random.Generator, c
             raise ValueError("gold_share needs both gold and silver utterances")
         weights = np.where(gold, gold_share / weights[gold].sum(), (1 - gold_share) / weights[~gold].sum()) * weights
     picks = rng.choice(len(usable), size=chunks, p=weights / weights.sum())
-    feats, wins, tgts, qual, lipw = [], [], [], [], []
+    feats, wins, tgts, qual = [], [], [], []
     for i in picks:
         u = usable[i]
         t0 = int(rng.integers(0, u.n_frames - frames - 1))
@@ -75,12 +71,10 @@ def sample_batch(utts: list[Utterance], target: str, rng: np.random.Generator, c
         wins.append(w - lo)
         tgts.append(u.offsets(target, t0, frames + 2))
         qual.append(u.quality)
-        lipw.append(frame_weight[u.labial[t0:t0 + frames + 2]] if u.labial is not None
-                    else np.ones(frames + 2, np.float32))
     n_bins = max(len(f) for f in feats)
     feats = [np.pad(f, ((0, n_bins - len(f)), (0, 0))) for f in feats]
     return Batch(torch.from_numpy(np.stack(feats)), torch.from_numpy(np.stack(wins)).long(),
-                 torch.from_numpy(np.stack(tgts)), torch.tensor(qual), torch.from_numpy(np.stack(lipw)))
+                 torch.from_numpy(np.stack(tgts)), torch.tensor(qual))
 
 
 def fan_triangles(indices: np.ndarray, counts: np.ndarray) -> np.ndarray:
@@ -126,8 +120,6 @@ class LipGapLoss:
     error is least at a half-closed slit (the mean of shut and open), the distance nearer the more
     likely of the two. At 3,424 steps the distance (weight 0.5) gave held-out TTS closure F1 0.495
     where the square gave 0.438 (weight 1.0) and 0.333 (weight 0.1).
-    Frames can weigh more than others: those where the lips meet (/p b m/), and /f v/, which sound
-    most like /b/ but keep the lips apart.
     """
 
     EPS = 1e-8  # under the square root: a finite gradient where the gaps agree exactly
@@ -140,10 +132,8 @@ class LipGapLoss:
         v = offsets.reshape(*offsets.shape[:-1], -1, 3)
         return v[..., self.upper, :].mean(-2) - v[..., self.lower, :].mean(-2)
 
-    def __call__(self, pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
-        """The mean distance over frames, each frame's scaled by its weight (1 without weights)."""
-        dist = (((self.gap(pred) - self.gap(target)) ** 2).sum(-1) + self.EPS).sqrt()
-        return (dist if weights is None else dist * weights).mean()
+    def __call__(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        return (((self.gap(pred) - self.gap(target)) ** 2).sum(-1) + self.EPS).sqrt().mean()
 
 
 def cvae_losses(model: CVAE, batch: Batch, cfg: CVAETrainConfig, normal_loss: NormalLoss | None,
@@ -182,7 +172,7 @@ def cvae_losses(model: CVAE, batch: Batch, cfg: CVAETrainConfig, normal_loss: No
     # network's forward and backward together, and neighbouring frames give nearly the same term.
     out["normal"] = (normal_loss(pred[::NORMAL_STRIDE], tgt[::NORMAL_STRIDE]) if normal_loss is not None
                      else torch.zeros(()))
-    out["lip"] = lip_loss(pred, tgt, batch.lip_weights.flatten()) if lip_loss is not None else torch.zeros(())
+    out["lip"] = lip_loss(pred, tgt) if lip_loss is not None else torch.zeros(())
     out["loss"] = (out["nll"] + cfg.kl_weight * out["kl"] + cfg.normal_weight * out["normal"]
                    + cfg.lip_weight * out["lip"])
     return out
@@ -315,8 +305,7 @@ def train_cvae(model: CVAE, utts: list[Utterance], target: str, cfg: CVAETrainCo
     model.train()
     for step in range(start, cfg.steps):
         _cosine_lr(opt, cfg.lr, step, cfg.steps)
-        batch = sample_batch(utts, target, rng, cfg.chunks, cfg.chunk_frames, cfg.gold_share,
-                             (cfg.bilabial_weight, cfg.labiodental_weight))
+        batch = sample_batch(utts, target, rng, cfg.chunks, cfg.chunk_frames, cfg.gold_share)
         losses = objective(batch, cfg, normal_loss, lip_loss)
         opt.zero_grad()
         losses["loss"].backward()
