@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 from voice2face.core.runtime import features, speech_encoder
-from voice2face.core.runtime.audio import SAMPLE_RATE, active_power
+from voice2face.core.runtime.audio import SAMPLE_RATE, active_power, window_power
 from voice2face.core.runtime.inference import raw_speech_inputs
 from voice2face.core.runtime.models import encoder_config
 
@@ -148,7 +148,10 @@ def _at_level(x: np.ndarray, db: float) -> np.ndarray:
 def test_speech_inside_the_level_range_is_heard_as_it_is_and_quieter_at_its_floor():
     x = _speechlike(3.0, seed=3)
     lo, hi = speech_encoder.LEVEL_RANGE_DB
-    assert speech_encoder.level_gain(_at_level(x, lo + 1)) == 1.0 == speech_encoder.level_gain(_at_level(x, hi - 1))
+
+    def gain(y: np.ndarray) -> float:
+        return speech_encoder.level_gain(window_power(y, speech_encoder.HOP))
+    assert gain(_at_level(x, lo + 1)) == 1.0 == gain(_at_level(x, hi - 1))
 
     def heard_apart(a: float, b: float) -> float:  # mean |difference| of the frames (int8 rounding: about 0.015)
         return float(np.abs(speech_encoder.encode(_at_level(x, a)) - speech_encoder.encode(_at_level(x, b))).mean())
@@ -158,4 +161,5 @@ def test_speech_inside_the_level_range_is_heard_as_it_is_and_quieter_at_its_floo
 
 def test_near_silence_is_not_lifted_into_speech():
     x = _at_level(_speechlike(2.0), -110.0)
-    assert speech_encoder.level_gain(x) == pytest.approx(10 ** (speech_encoder.MAX_LIFT_DB / 20))
+    gain = speech_encoder.level_gain(window_power(x, speech_encoder.HOP))
+    assert gain == pytest.approx(10 ** (speech_encoder.MAX_LIFT_DB / 20))

@@ -20,25 +20,32 @@ SILENCE_PEAK = 10 ** (-60 / 20)  # -60 dBFS: below this there is nothing to lip-
 MAX_PEAK = 1000.0  # +60 dBFS: float files may clip past ±1 (and are clipped), but not by this much
 
 
+POWER_BLOCK = 6000  # windows squared in float64 at a time: 6000 x 20 ms windows is 15 MB
+
+
 def window_power(samples: np.ndarray, win: int) -> np.ndarray:
     """Mean power of each whole window of `win` samples, in float64 a block of windows at a time: an hour's
     samples in float64 would be half a GB."""
     x = np.asarray(samples)
     n = len(x) // win
     p = np.empty(n, np.float64)
-    for lo in range(0, n, 6000):
-        hi = min(n, lo + 6000)
+    for lo in range(0, n, POWER_BLOCK):
+        hi = min(n, lo + POWER_BLOCK)
         p[lo:hi] = np.mean(x[lo * win:hi * win].astype(np.float64).reshape(hi - lo, win) ** 2, axis=1)
     return p
 
 
+def speech_power(power: np.ndarray) -> float:
+    """Mean of the window powers within 35 dB of the loudest, so a line's pauses do not count as quiet speech."""
+    return float(np.mean(power[power >= power.max() * 10 ** (-35 / 10)]) + 1e-20)
+
+
 def active_power(samples: np.ndarray, sr: int = SAMPLE_RATE, win_s: float = 0.02) -> float:
-    """Mean power of the speech-active part: windows of `win_s` within 35 dB of the loudest, so a line's
-    pauses do not count as quiet speech."""
+    """Mean power of the speech-active part: `speech_power` of the windows of `win_s`."""
     p = window_power(samples, max(1, int(win_s * sr)))
     if not len(p):
         return float(np.mean(np.asarray(samples, np.float64) ** 2) + 1e-20)
-    return float(np.mean(p[p >= p.max() * 10 ** (-35 / 10)]) + 1e-20)
+    return speech_power(p)
 
 
 class AudioError(ValueError):

@@ -43,7 +43,7 @@ from typing import Callable
 
 import numpy as np
 
-from .audio import SAMPLE_RATE, active_power, window_power
+from .audio import SAMPLE_RATE, speech_power, window_power
 from .features import mel_triangles
 
 N_FFT = 400
@@ -54,7 +54,7 @@ MAX_WINDOW = 10 * SAMPLE_RATE // MEL_HOP  # log-mel frames of the longest window
 LEAD_S = 0.32  # silence before (and after) the audio: the first and last frames' windows exist
 MIN_PIECE_S = 4.0  # the shortest piece long audio is cut into
 QUIET_S = 0.2  # the span whose loudness decides where long audio is cut
-LEVEL_RANGE_DB = (-40.0, -6.0)  # speech levels (dBFS, `audio.active_power`) heard as they are: the corpus' lie inside
+LEVEL_RANGE_DB = (-40.0, -6.0)  # speech levels (dBFS, `audio.speech_power`) heard as they are: the corpus' lie inside
 MAX_LIFT_DB = 40.0  # near-silence is not lifted into speech: no quiet recording needs more
 
 
@@ -200,8 +200,9 @@ def max_piece() -> int:
     return MAX_WINDOW * MEL_HOP - 2 * lead_frames() * HOP
 
 
-def pieces(samples: np.ndarray) -> list[tuple[int, int]]:
-    """(start, end) sample ranges that tile the audio, each encoded as a line of its own.
+def pieces(samples: np.ndarray, power: np.ndarray | None = None) -> list[tuple[int, int]]:
+    """(start, end) sample ranges that tile the audio, each encoded as a line of its own; `power`, the
+    audio's 20 ms window powers where the caller has them already.
 
     Audio up to `max_piece()` is one piece. Longer audio is cut at the quietest QUIET_S between
     MIN_PIECE_S and `max_piece()` after the last cut (the middle of a pause, where a line has one), on the
@@ -210,7 +211,7 @@ def pieces(samples: np.ndarray) -> list[tuple[int, int]]:
     if n <= max_piece():
         return [(0, n)]
     m = n // HOP
-    energy = window_power(np.asarray(samples, np.float32), HOP)
+    energy = window_power(np.asarray(samples, np.float32), HOP) if power is None else power
     k = max(1, round(QUIET_S * SAMPLE_RATE / HOP))
     quiet = np.convolve(energy, np.ones(k) / k, mode="same")
     longest, shortest = max_piece() // HOP, round(MIN_PIECE_S * SAMPLE_RATE / HOP)
@@ -228,9 +229,12 @@ def pieces(samples: np.ndarray) -> list[tuple[int, int]]:
     return [(a * HOP, b * HOP if b < m else n) for a, b in zip(cuts, cuts[1:] + [m + 1])]
 
 
-def level_gain(samples: np.ndarray) -> float:
-    """The factor that brings the audio's speech level into LEVEL_RANGE_DB: 1 inside it."""
-    level = 10 * math.log10(active_power(samples))
+def level_gain(power: np.ndarray) -> float:
+    """The factor that brings the speech level of audio with these 20 ms window powers into LEVEL_RANGE_DB:
+    1 inside it, and for audio shorter than one window."""
+    if not len(power):
+        return 1.0
+    level = 10 * math.log10(speech_power(power))
     change = float(np.clip(level, *LEVEL_RANGE_DB)) - level
     return 10 ** (min(change, MAX_LIFT_DB) / 20)
 
@@ -257,9 +261,10 @@ def encode(samples: np.ndarray, name: str = DEFAULT_ENCODER,
     `on_window(done, total)` is called after each window: a long line's progress, and the place to stop
     it (an exception it raises ends the encoding)."""
     model = load_encoder(name)
-    cut = pieces(samples)
+    power = window_power(np.asarray(samples, np.float32), HOP)
+    cut = pieces(samples, power)
     lead = lead_frames()
-    gain = np.float32(level_gain(samples))
+    gain = np.float32(level_gain(power))
     out = np.empty((2 * lead + len(samples) // HOP, ENCODERS[name].dim), np.float32)
     for i, (a, b) in enumerate(cut):
         frames = _encode_piece(model, samples[a:b] * gain)  # times 1.0 inside the range: the same samples
