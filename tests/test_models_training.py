@@ -260,3 +260,27 @@ def test_lip_gap_loss_prefers_the_likelier_of_shut_and_open_to_a_slit_between():
     costs = [float(loss(mesh(g).expand(10, -1), targets)) for g in candidates]
     assert candidates[int(np.argmin(costs))] == 0.0
     assert costs[6] > costs[0]  # the mean's slit (0.3) costs more than shut
+
+
+def test_labiodental_frames_weigh_more_in_the_lip_gap_loss():
+    """Closing the lips on an /f v/ frame costs labiodental_weight times what it costs elsewhere."""
+    from dataclasses import replace
+
+    from voice2face.core.training.train import LipGapLoss, sample_batch
+    loss = LipGapLoss(np.array([0]), np.array([1]))
+    shut, open_ = torch.tensor([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0]]), torch.tensor([[0.0, 1.0, 0.0, 0.0, 0.0, 0.0]])
+    assert float(loss(shut, open_, torch.tensor([3.0]))) == pytest.approx(3 * float(loss(shut, open_)), rel=1e-4)
+    utts = synthetic_utterances(2)
+    utts = [replace(u, labiodental=np.arange(u.n_frames) % 5 == 0) for u in utts]
+    batch = sample_batch(utts, "face", np.random.default_rng(0), 8, 16, labiodental_weight=3.0)
+    assert batch.lip_weights.shape == batch.targets.shape[:2]
+    assert set(batch.lip_weights.unique().tolist()) == {1.0, 3.0}
+    assert float((batch.lip_weights == 3.0).float().mean()) == pytest.approx(0.2, abs=0.05)
+
+
+def test_phone_frames_follow_the_metric_frame_rule():
+    from voice2face.core.training import metrics
+    segs = [(0.0, 0.1, "pau"), (0.1, 0.2, "v"), (0.2, 0.3, "b"), (0.3, 0.4, "f")]
+    lab = metrics.phone_frames(segs, 12, frozenset({"f", "v"}))
+    assert np.flatnonzero(lab).tolist() == [3, 4, 5, 9, 10, 11]
+    assert np.flatnonzero(metrics.frame_labels(segs, 12)[1]).tolist() == [6, 7, 8]

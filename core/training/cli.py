@@ -62,6 +62,9 @@ FACE_CHUNKS = 12  # chunks of 16 frames per face cVAE step (8 for the tongue): 1
 LIP_WEIGHT = 3.0  # the face cVAE's lip-gap distance against its mesh NLL. Whole runs, held-out TTS / real
 #                   English / queen closure F1: 1.5 gave 0.702 / 0.560 / 0.271, 3 0.699 / 0.595 / 0.328,
 #                   5 0.709 / 0.548 / 0.348 (one seed each; weight 3 with seed 1 gave 0.646 / 0.596 / 0.317)
+LABIODENTAL_WEIGHT = 2.0  # what an /f v/ frame counts in the lip-gap loss: the bundle of a9832c0 closed the lips
+#                          on 11.5% of the langs set's /f v/ frames, /v/ heard as /b/ (on training voices too);
+#                          at 3, real English closure F1 fell to 0.791 (docs/experiments.md, 2026-12-25)
 GOLD_SHARE = 0.6  # of the face cVAE's batch frames: silver (its closures lagged and undershot) is 60% of
 #                   the corpus, and as it was, the gold closures came out as a slit
 
@@ -199,6 +202,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--m2r-steps", type=int, default=Mesh2RigTrainConfig.steps)
     ap.add_argument("--sigma", type=float, default=Mesh2RigTrainConfig.sigma, help="Mesh2Rig input noise")
     ap.add_argument("--lip-weight", type=float, default=LIP_WEIGHT, help="weight of the face cVAE's lip-gap loss")
+    ap.add_argument("--labiodental-weight", type=float, default=LABIODENTAL_WEIGHT,
+                    help="what an /f v/ frame counts in the face cVAE's lip-gap loss (1: as any frame)")
     ap.add_argument("--kl-weight", type=float, default=CVAETrainConfig.kl_weight,
                     help="weight per nat of the face cVAE's KL term")
     ap.add_argument("--gold-share", type=float, default=GOLD_SHARE,
@@ -227,7 +232,8 @@ def main(argv: list[str] | None = None) -> None:
     data = load_corpus(corpus_dir, cvae_config(args.front_end, 1))
     log(f"loaded {len(data.train)} training and {len(data.val)} held-out utterances")
     face_cfg = CVAETrainConfig(steps=args.face_steps, chunks=FACE_CHUNKS, seed=args.seed, lip_weight=args.lip_weight,
-                               kl_weight=args.kl_weight, gold_share=batch_gold_share(args.gold_share, data.train))
+                               labiodental_weight=args.labiodental_weight, kl_weight=args.kl_weight,
+                               gold_share=batch_gold_share(args.gold_share, data.train))
     tongue_cfg = CVAETrainConfig(steps=args.tongue_steps, seed=args.seed)
     m2r_cfg = Mesh2RigTrainConfig(steps=args.m2r_steps, sigma=args.sigma, seed=args.seed)
     face, tongue, m2r, summary = train_networks(data, args.work / "checkpoints", args.front_end, face_cfg,

@@ -43,17 +43,24 @@ def mesh_lip_gap(offsets_m: np.ndarray) -> np.ndarray:
     return np.linalg.norm(pos[:, up].mean(1) - pos[:, lo].mean(1), axis=1)
 
 
+def phone_frames(phones: list[tuple[float, float, str]], n_frames: int, names: frozenset[str]) -> np.ndarray:
+    """Per 30 fps frame: whether it lies inside a segment of one of `names` (segments in seconds)."""
+    t = np.arange(n_frames) / channels.FPS
+    inside = np.zeros(n_frames, bool)
+    for start, end, phone in phones:
+        if phone in names:
+            inside |= (t >= start) & (t < end)
+    return inside
+
+
 def frame_labels(phones: list[tuple[float, float, str]], n_frames: int) -> tuple[np.ndarray, np.ndarray]:
     """Per 30 fps frame: (is speech, is inside a /p b m/ segment), from phone segments in seconds."""
     t = np.arange(n_frames) / channels.FPS
-    speech, bilabial = np.zeros(n_frames, bool), np.zeros(n_frames, bool)
+    speech = np.zeros(n_frames, bool)
     for start, end, phone in phones:
-        inside = (t >= start) & (t < end)
         if not is_silence(phone):
-            speech |= inside
-        if phone in BILABIALS:
-            bilabial |= inside
-    return speech, bilabial
+            speech |= (t >= start) & (t < end)
+    return speech, phone_frames(phones, n_frames, BILABIALS)
 
 
 @dataclass

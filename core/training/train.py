@@ -34,6 +34,7 @@ class CVAETrainConfig:
     kl_weight: float = 0.01     # per nat, against the per-dimension MSE: keeps z to style, not phones
     normal_weight: float = 1.0  # vertex-normal cosine loss (Eq. 6)
     lip_weight: float = 0.0     # lip-gap loss (`LipGapLoss`); the face cVAE trains with LIP_WEIGHT
+    labiodental_weight: float = 1.0  # what an /f v/ frame counts in the lip-gap loss, against 1 for the others
     gold_share: float | None = None  # share of gold frames per batch (None: as the corpus has them)
     checkpoint_s: float = 120.0
     observation_var: float = 0.5  # fixed variance of the Gaussian likelihood (Eq. 4), normalized units
@@ -46,13 +47,14 @@ class Batch:
     windows: torch.Tensor  # (U, L + 4, 64) bin indices into feats for frames t0-2 .. t0+L+1
     targets: torch.Tensor  # (U, L + 2, D) normalized offsets of frames t0 .. t0+L+1
     quality: torch.Tensor  # (U,)
+    lip_weights: torch.Tensor  # (U, L + 2) each target frame's weight in the lip-gap loss
 
 
 def sample_batch(utts: list[Utterance], target: str, rng: np.random.Generator, chunks: int, frames: int,
-                 gold_share: float | None = None) -> Batch:
+                 gold_share: float | None = None, labiodental_weight: float = 1.0) -> Batch:
     """Random chunks of consecutive frames, utterances drawn in proportion to their length; with
     gold_share, that share of the frames drawn from gold utterances (the rest from silver) however
-    the corpus divides its minutes."""
+    the corpus divides its minutes. Frames inside /f v/ weigh labiodental_weight in the lip-gap loss."""
     usable = [u for u in utts if u.n_frames >= frames + 2]
     weights = np.array([u.n_frames for u in usable], np.float64)
     if gold_share is not None:
@@ -61,7 +63,7 @@ def sample_batch(utts: list[Utterance], target: str, rng: np.random.Generator, c
             raise ValueError("gold_share needs both gold and silver utterances")
         weights = np.where(gold, gold_share / weights[gold].sum(), (1 - gold_share) / weights[~gold].sum()) * weights
     picks = rng.choice(len(usable), size=chunks, p=weights / weights.sum())
-    feats, wins, tgts, qual = [], [], [], []
+    feats, wins, tgts, qual, lipw = [], [], [], [], []
     for i in picks:
         u = usable[i]
         t0 = int(rng.integers(0, u.n_frames - frames - 1))
@@ -71,10 +73,12 @@ def sample_batch(utts: list[Utterance], target: str, rng: np.random.Generator, c
         wins.append(w - lo)
         tgts.append(u.offsets(target, t0, frames + 2))
         qual.append(u.quality)
+        lab = u.labiodental[t0:t0 + frames + 2] if u.labiodental is not None else np.zeros(frames + 2, bool)
+        lipw.append(np.where(lab, labiodental_weight, 1.0).astype(np.float32))
     n_bins = max(len(f) for f in feats)
     feats = [np.pad(f, ((0, n_bins - len(f)), (0, 0))) for f in feats]
     return Batch(torch.from_numpy(np.stack(feats)), torch.from_numpy(np.stack(wins)).long(),
-                 torch.from_numpy(np.stack(tgts)), torch.tensor(qual))
+                 torch.from_numpy(np.stack(tgts)), torch.tensor(qual), torch.from_numpy(np.stack(lipw)))
 
 
 def fan_triangles(indices: np.ndarray, counts: np.ndarray) -> np.ndarray:
@@ -120,6 +124,7 @@ class LipGapLoss:
     error is least at a half-closed slit (the mean of shut and open), the distance nearer the more
     likely of the two. At 3,424 steps the distance (weight 0.5) gave held-out TTS closure F1 0.495
     where the square gave 0.438 (weight 1.0) and 0.333 (weight 0.1).
+    Frames can weigh more than others: /f v/ sound most like /b/ but keep the lips apart.
     """
 
     EPS = 1e-8  # under the square root: a finite gradient where the gaps agree exactly
@@ -132,8 +137,10 @@ class LipGapLoss:
         v = offsets.reshape(*offsets.shape[:-1], -1, 3)
         return v[..., self.upper, :].mean(-2) - v[..., self.lower, :].mean(-2)
 
-    def __call__(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        return (((self.gap(pred) - self.gap(target)) ** 2).sum(-1) + self.EPS).sqrt().mean()
+    def __call__(self, pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+        """The mean distance over frames, each frame's scaled by its weight (1 without weights)."""
+        dist = (((self.gap(pred) - self.gap(target)) ** 2).sum(-1) + self.EPS).sqrt()
+        return (dist if weights is None else dist * weights).mean()
 
 
 def cvae_losses(model: CVAE, batch: Batch, cfg: CVAETrainConfig, normal_loss: NormalLoss | None,
@@ -172,7 +179,7 @@ def cvae_losses(model: CVAE, batch: Batch, cfg: CVAETrainConfig, normal_loss: No
     # network's forward and backward together, and neighbouring frames give nearly the same term.
     out["normal"] = (normal_loss(pred[::NORMAL_STRIDE], tgt[::NORMAL_STRIDE]) if normal_loss is not None
                      else torch.zeros(()))
-    out["lip"] = lip_loss(pred, tgt) if lip_loss is not None else torch.zeros(())
+    out["lip"] = lip_loss(pred, tgt, batch.lip_weights.flatten()) if lip_loss is not None else torch.zeros(())
     out["loss"] = (out["nll"] + cfg.kl_weight * out["kl"] + cfg.normal_weight * out["normal"]
                    + cfg.lip_weight * out["lip"])
     return out
@@ -305,7 +312,7 @@ def train_cvae(model: CVAE, utts: list[Utterance], target: str, cfg: CVAETrainCo
     model.train()
     for step in range(start, cfg.steps):
         _cosine_lr(opt, cfg.lr, step, cfg.steps)
-        batch = sample_batch(utts, target, rng, cfg.chunks, cfg.chunk_frames, cfg.gold_share)
+        batch = sample_batch(utts, target, rng, cfg.chunks, cfg.chunk_frames, cfg.gold_share, cfg.labiodental_weight)
         losses = objective(batch, cfg, normal_loss, lip_loss)
         opt.zero_grad()
         losses["loss"].backward()
