@@ -19,7 +19,7 @@ import numpy as np
 from voice2face.bench import eval_lipsync, eval_sets
 from voice2face.core.head import rig
 from voice2face.core.runtime.inference import Voice2FaceModel
-from voice2face.core.runtime.style import optimize_latent
+from voice2face.core.runtime.style import StyleChoice, optimize_latent
 from voice2face.core.training.cli import neutral_clips
 from voice2face.core.training.dataset import Utterance, load_utterance
 
@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> None:
     f1s = []
     for draw in range(args.draws):
         res = optimize_latent(model.face, neutral_clips(lines, np.random.default_rng(draw), args.clips))
-        t = eval_lipsync.evaluate_set(model, res.z, items)[0]["model"]
+        t = eval_lipsync.evaluate_set(model, StyleChoice(res.z, 1.0, f"neutral, draw {draw}"), items)[0]["model"]
         p, r, f1 = eval_lipsync.Tally.prf(t.tp, t.fp, t.fn)
         f1s.append(f1)
         print(f"draw {draw}: |z| {np.linalg.norm(res.z):5.2f}  MSE {res.mse_zero:.4f} -> {res.mse_after:.4f}  "
