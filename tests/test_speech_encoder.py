@@ -145,13 +145,15 @@ def _at_level(x: np.ndarray, db: float) -> np.ndarray:
     return (x * np.sqrt(10 ** (db / 10) / active_power(x))).astype(np.float32)
 
 
+def _gain(x: np.ndarray) -> float:
+    """The encoder's level gain for audio x, from its 20 ms window powers as `encode` measures them."""
+    return speech_encoder.level_gain(window_power(x, speech_encoder.HOP))
+
+
 def test_speech_inside_the_level_range_is_heard_as_it_is_and_quieter_at_its_floor():
     x = _speechlike(3.0, seed=3)
     lo, hi = speech_encoder.LEVEL_RANGE_DB
-
-    def gain(y: np.ndarray) -> float:
-        return speech_encoder.level_gain(window_power(y, speech_encoder.HOP))
-    assert gain(_at_level(x, lo + 1)) == 1.0 == gain(_at_level(x, hi - 1))
+    assert _gain(_at_level(x, lo + 1)) == 1.0 == _gain(_at_level(x, hi - 1))
 
     def heard_apart(a: float, b: float) -> float:  # mean |difference| of the frames (int8 rounding: about 0.015)
         return float(np.abs(speech_encoder.encode(_at_level(x, a)) - speech_encoder.encode(_at_level(x, b))).mean())
@@ -161,5 +163,4 @@ def test_speech_inside_the_level_range_is_heard_as_it_is_and_quieter_at_its_floo
 
 def test_near_silence_is_not_lifted_into_speech():
     x = _at_level(_speechlike(2.0), -110.0)
-    gain = speech_encoder.level_gain(window_power(x, speech_encoder.HOP))
-    assert gain == pytest.approx(10 ** (speech_encoder.MAX_LIFT_DB / 20))
+    assert _gain(x) == pytest.approx(10 ** (speech_encoder.MAX_LIFT_DB / 20))
