@@ -16,11 +16,11 @@ Six sets, built once and cached under data/eval (gitignored), loaded as `EvalIte
   (`corpus.real_speaker_held_out`, corpus seed 0), so none of them is ever trained on. Phones are
   pocketsphinx's forced alignment of the game's subtitles (`core/queen.py`, labels cached under
   data/eval/queen-labels): again an aligner's timings, on audio further from the acoustic model.
-- ``langs``: a development set, not a check set: up to LANGS_PER_LANGUAGE gold lines per language
-  (English, German, Spanish, Finnish, French, Italian, Dutch, Portuguese) from the validation split
-  of the training corpus at CORPUS (build it first: `./dev train` builds it before training), drawn
-  with LANGS_SEED, clean and augmented as the corpus made them. Its speakers are the languages,
-  so the F1-by-speaker line reads per language. The validation split is never trained on, but its
+- ``langs``: a development set, not a check set: up to corpus.LANGS_PER_LANGUAGE gold lines per language
+  (34 languages) from the validation split of the training corpus at CORPUS (build it first: `./dev
+  train` builds it before training), drawn by `corpus.langs_lines`, clean and augmented as the corpus
+  made them; the neutral preset is fit on other lines. Its speakers are the languages, so the
+  F1-by-speaker line reads per language. The validation split is never trained on, but its
   voices and synthesizers are the corpus', so these figures flatter the model: use them to compare
   ways of sealing across languages, not as held-out quality.
 - ``voices``: a development set beside langs: the langs set's espeak-ng lines of each language
@@ -318,8 +318,6 @@ def _build_queen(folder: Path, labels: Path) -> list[dict]:
 
 
 CORPUS = ROOT / "data" / "train" / "corpus"
-LANGS_PER_LANGUAGE = 24
-LANGS_SEED = 7
 
 
 def _build_langs(folder: Path) -> list[dict]:
@@ -327,19 +325,13 @@ def _build_langs(folder: Path) -> list[dict]:
     if not index.is_file():
         raise FileNotFoundError(f"the langs set is drawn from the training corpus, and {index} is missing: "
                                 "build the corpus first (./dev train builds it before training)")
-    by_lang: dict[str, list[dict]] = {}
-    for e in json.loads(index.read_text())["utterances"]:
-        if e["quality"] == "gold" and e["split"] == "val":
-            by_lang.setdefault(e["lang"], []).append(e)
-    rng = np.random.default_rng(LANGS_SEED)
     out = []
-    for lang, entries in sorted(by_lang.items()):
-        for e in rng.permutation(entries)[:LANGS_PER_LANGUAGE]:
-            with np.load(CORPUS / "utt" / f"{e['id']}.npz", allow_pickle=False) as z:
-                phones = [(float(a), float(b), str(p)) for a, b, p in zip(z["phones_start"], z["phones_end"], z["phones"])]
-                text = str(z["text"])
-            samples = audio.load_audio(CORPUS / "utt" / f"{e['id']}.wav")
-            out.append(_save(folder, EvalItem(e["id"], samples, phones, "langs", lang, text)))
+    for e in corpus.langs_lines(json.loads(index.read_text())):
+        with np.load(CORPUS / "utt" / f"{e['id']}.npz", allow_pickle=False) as z:
+            phones = [(float(a), float(b), str(p)) for a, b, p in zip(z["phones_start"], z["phones_end"], z["phones"])]
+            text = str(z["text"])
+        samples = audio.load_audio(CORPUS / "utt" / f"{e['id']}.wav")
+        out.append(_save(folder, EvalItem(e["id"], samples, phones, "langs", e["lang"], text)))
     return out
 
 
@@ -432,7 +424,7 @@ def _version(name: str) -> str:
         spec = [REAL_CLIPS, ALIGN_SILPROB]
     elif name == "langs":
         index = CORPUS / "index.json"
-        spec = [hashlib.sha1(index.read_bytes()).hexdigest() if index.is_file() else "", LANGS_PER_LANGUAGE, LANGS_SEED,
+        spec = [hashlib.sha1(index.read_bytes()).hexdigest() if index.is_file() else "", corpus.LANGS_PER_LANGUAGE, corpus.LANGS_SEED,
                 "text"]
     elif name == "voices":
         spec = [_version("langs"), VOICES_PER_LANGUAGE, VOICES_SEED, espeak.VARIANTS, corpus.ESPEAK_VOICES]

@@ -3,8 +3,8 @@
     python bench/preset_spread.py [--bundle DIR] [--corpus data/train/corpus] [--draws 5] [--clips 24]
 
 Training makes the bundled "neutral" z by latent optimization on `--clips` closure-centred clips
-drawn from the corpus's neutral held-out lines (`train_cli.neutral_clips`, draw 0). This script
-re-runs that optimization for draws 0..N-1 of the clips, with the networks fixed, and prints each
+drawn from the corpus's neutral held-out lines outside the dev sets (`train_cli.neutral_clips`, draw
+0). This script re-runs that optimization for draws 0..N-1 of the clips, with the networks fixed, and prints each
 z's norm, reconstruction MSE and held-out TTS quick-set closure P / R / F1
 (`eval_lipsync.evaluate_set`), then the mean and spread of F1: the part of a bundle's score that
 comes from the preset rather than the networks.
@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 from voice2face.bench import eval_lipsync, eval_sets
+from voice2face.core.corpus import build as corpus_build
 from voice2face.core.head import rig
 from voice2face.core.runtime.inference import Voice2FaceModel
 from voice2face.core.runtime.style import StyleChoice, optimize_latent
@@ -25,10 +26,11 @@ from voice2face.core.training.dataset import Utterance, load_utterance
 
 
 def neutral_lines(corpus: Path, model: Voice2FaceModel) -> list[Utterance]:
-    """The corpus's neutral held-out lines, normalized as training normalized them."""
+    """The lines training fits the neutral preset on (`corpus_build.preset_lines`), normalized as training
+    normalized them."""
     index = json.loads((corpus / "index.json").read_text())
-    neutral = set(index["split"]["val_neutral"])
-    lines = [load_utterance(corpus / "utt" / f"{e['id']}.npz", model.face.cfg) for e in index["utterances"] if e["speaker"] in neutral]
+    fit_on = corpus_build.preset_lines(index)
+    lines = [load_utterance(corpus / "utt" / f"{e['id']}.npz", model.face.cfg) for e in index["utterances"] if e["id"] in fit_on]
     for u in lines:
         u.feats = model.stats.apply(u.feats).astype(np.float32)
         u.face = rig.face_offsets(u.face_rig) / model.face_scale
@@ -47,7 +49,7 @@ def main(argv: list[str] | None = None) -> None:
     model = load_bundle(eval_lipsync.find_bundle(args.bundle))
     lines = neutral_lines(args.corpus, model)
     items = eval_sets.quick_subset(eval_sets.load("tts"))
-    print(f"{len(lines)} neutral held-out lines; held-out TTS quick set, {len(items)} clips")
+    print(f"{len(lines)} neutral held-out lines outside the dev sets; held-out TTS quick set, {len(items)} clips")
     f1s = []
     for draw in range(args.draws):
         res = optimize_latent(model.face, neutral_clips(lines, np.random.default_rng(draw), args.clips))

@@ -373,3 +373,22 @@ def test_joined_lines_are_training_lines_back_to_back_resting_in_the_pause(tmp_p
             assert gap[1] - gap[0] >= joined.PAUSE_S[0] - 1e-6
             mid = int((gap[0] + gap[1]) / 2 * 30)
             assert np.abs(z["face"][mid]).max() < 0.05  # the face rests in the pause
+
+
+def test_neutral_preset_lines_are_outside_the_langs_set():
+    """The neutral preset is fit on held-out lines; those of a dev set would flatter its figures."""
+    def entry(i, speaker, lang, quality="gold"):
+        return {"id": f"{speaker}-{i:03d}", "speaker": speaker, "lang": lang, "quality": quality,
+                "split": "train" if speaker.startswith("train") else "val"}
+    utts = ([entry(i, "val_de", "de") for i in range(30)] + [entry(i, "val_en", "en") for i in range(10)]
+            + [entry(i, "val_en", "en", "silver") for i in range(10, 15)] + [entry(i, "train_de", "de") for i in range(5)]
+            + [entry(i, "styled_de", "de") for i in range(5)])
+    index = {"utterances": utts, "split": {"val_neutral": ["val_de", "val_en"]}}
+    langs = [e["id"] for e in corpus.langs_lines(index)]
+    assert len(langs) == corpus.LANGS_PER_LANGUAGE + 10 and len(set(langs)) == len(langs)
+    assert all(e["split"] == "val" and e["quality"] == "gold" for e in corpus.langs_lines(index))
+    assert langs == [e["id"] for e in corpus.langs_lines(index)]  # drawn the same way every time
+    preset = corpus.preset_lines(index)
+    assert not preset & set(langs)
+    assert preset == {e["id"] for e in utts if e["speaker"] in ("val_de", "val_en")} - set(langs)
+    assert {e["id"] for e in utts if e["quality"] == "silver"} <= preset

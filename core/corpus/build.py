@@ -536,6 +536,31 @@ def write_index(out: Path, speakers: list[Speaker], entries: list[dict], seed: i
     return index
 
 
+LANGS_PER_LANGUAGE = 24  # gold validation lines per language in the langs development set
+LANGS_SEED = 7
+
+
+def langs_lines(index: dict) -> list[dict]:
+    """The index entries the langs development set is made of (bench/eval_sets.py): up to
+    LANGS_PER_LANGUAGE gold validation lines per language, drawn with LANGS_SEED, by language.
+    Kept beside the split because training must know them too: the neutral preset is fit on
+    validation lines (`preset_lines`), and a preset fit on a dev set's lines flatters its figures."""
+    by_lang: dict[str, list[dict]] = {}
+    for e in index["utterances"]:
+        if e["quality"] == "gold" and e["split"] == "val":
+            by_lang.setdefault(e["lang"], []).append(e)
+    rng = np.random.default_rng(LANGS_SEED)
+    return [e for _, entries in sorted(by_lang.items()) for e in rng.permutation(entries)[:LANGS_PER_LANGUAGE]]
+
+
+def preset_lines(index: dict) -> set[str]:
+    """Ids of the lines the neutral preset is fit on: the neutral validation speakers' lines that no
+    development set holds (the voices and rates sets speak the langs set's text again)."""
+    neutral = set(index["split"].get("val_neutral", []))
+    dev = {e["id"] for e in langs_lines(index)}
+    return {e["id"] for e in index["utterances"] if e["speaker"] in neutral and e["id"] not in dev}
+
+
 # ---------------------------------------------------------------------------- build
 def build(out: Path, minutes: float, seed: int = 0, jobs: int = 2,
           engines: tuple[str, ...] | list[str] = ENGINES, augment_share: float = AUGMENT_SHARE,

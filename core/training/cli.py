@@ -86,7 +86,7 @@ def face_normal_loss(scale: float) -> NormalLoss:
 
 
 def neutral_clips(utts: list[Utterance], rng: np.random.Generator, n_clips: int = 24) -> list[Clip]:
-    """Short clips of neutral validation speakers, each centred on a lip closure (paper 3.1.2)."""
+    """Short clips of held-out neutral lines, each centred on a lip closure (paper 3.1.2)."""
     clips = []
     for i in rng.permutation([i for i, u in enumerate(utts) if len(u.bilabial_times)])[:n_clips]:
         u = utts[i]
@@ -153,7 +153,8 @@ def assemble(data: Corpus, face: CVAE, tongue: CVAE, m2r: FaceMesh2Rig, summary:
     pool = data.neutral_val or data.val
     result = optimize_latent(face, neutral_clips(pool, np.random.default_rng(0)))
     model.presets["neutral"] = result.z
-    summary["neutral_preset"] = {"clips_from": "neutral validation speakers" if data.neutral_val else "validation",
+    summary["neutral_preset"] = {"clips_from": "neutral validation lines outside the dev sets" if data.neutral_val
+                                 else "validation",
                                  "mse_z0": result.mse_zero, "mse_optimized": result.mse_after}
     log(f"neutral preset: reconstruction MSE {result.mse_zero:.4f} (z=0) -> {result.mse_after:.4f}")
     return model

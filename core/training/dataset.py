@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..corpus import build as corpus_build
 from ..head import rig
 from ..runtime import audio, features, speech_encoder
 from ..runtime.files import write_atomic
@@ -61,7 +62,7 @@ class Utterance:
 class Corpus:
     train: list[Utterance]
     val: list[Utterance]
-    neutral_val: list[Utterance]  # validation speakers with the neutral style (for the neutral preset)
+    neutral_val: list[Utterance]  # neutral validation lines no dev set holds (for the neutral preset)
     stats: features.FeatureStats
     face_scale: float
     tongue_scale: float
@@ -137,7 +138,7 @@ def load_corpus(folder: str | Path, cfg: CVAEConfig, limit: int | None = None) -
     folder = Path(folder)
     index = json.loads((folder / "index.json").read_text())
     val_speakers = set(index["split"]["val"])
-    neutral = set(index["split"].get("val_neutral", []))
+    neutral = corpus_build.preset_lines(index)
     paths = [folder / "utt" / f"{e['id']}.npz" for e in index["utterances"]][:limit]
     utts = [load_utterance(p, cfg) for p in paths]
     train = [u for u in utts if u.speaker not in val_speakers]
@@ -155,7 +156,7 @@ def load_corpus(folder: str | Path, cfg: CVAEConfig, limit: int | None = None) -
         u.face_scale = face_scale
         if u.tongue is not None:
             u.tongue /= tongue_scale
-    return Corpus(train, val, [u for u in val if u.speaker in neutral], stats, face_scale, tongue_scale)
+    return Corpus(train, val, [u for u in val if u.uid in neutral], stats, face_scale, tongue_scale)
 
 
 def _tongue_offsets(tongue_rig: np.ndarray) -> np.ndarray:
