@@ -1,13 +1,12 @@
-"""How much the neutral preset's own clip draw moves held-out closure F1, on one trained bundle.
+"""How much a draw of the neutral preset's clips would move held-out closure F1, on one trained bundle.
 
     python bench/preset_spread.py [--bundle DIR] [--corpus data/train/corpus] [--draws 5] [--clips 24]
 
-Training makes the bundled "neutral" z by latent optimization on `--clips` closure-centred clips
-drawn from the corpus's neutral held-out lines outside the dev sets (`train_cli.neutral_clips`, draw
-0). This script re-runs that optimization for draws 0..N-1 of the clips, with the networks fixed, and prints each
-z's norm, reconstruction MSE and held-out TTS quick-set closure P / R / F1
-(`eval_lipsync.evaluate_set`), then the mean and spread of F1: the part of a bundle's score that
-comes from the preset rather than the networks.
+Training makes the bundled "neutral" z by latent optimization on a clip at every lip closure of the
+corpus's neutral held-out lines outside the dev sets (`train_cli.neutral_clips`). This script re-runs
+that optimization on the whole set and on draws 0..N-1 of `--clips` of its clips (what training did
+before 2026-12-25), with the networks fixed, and prints each z's norm, reconstruction MSE and held-out
+TTS quick-set closure P / R / F1 (`eval_lipsync.evaluate_set`), then the mean and spread of the draws' F1.
 """
 from __future__ import annotations
 
@@ -43,22 +42,28 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--corpus", type=Path, default=eval_lipsync.ROOT / "data" / "train" / "corpus",
                     help="the corpus the bundle trained on (default: the training command's)")
     ap.add_argument("--draws", type=int, default=5)
-    ap.add_argument("--clips", type=int, default=24, help="clips per draw (training uses 24)")
+    ap.add_argument("--clips", type=int, default=24, help="clips per draw (training drew 24 before 2026-12-25)")
     args = ap.parse_args(argv)
     from voice2face.weights_io.bundle import load_bundle
     model = load_bundle(eval_lipsync.find_bundle(args.bundle))
     lines = neutral_lines(args.corpus, model)
     items = eval_sets.quick_subset(eval_sets.load("tts"))
-    print(f"{len(lines)} neutral held-out lines outside the dev sets; held-out TTS quick set, {len(items)} clips")
-    f1s = []
-    for draw in range(args.draws):
-        res = optimize_latent(model.face, neutral_clips(lines, np.random.default_rng(draw), args.clips))
-        t = eval_lipsync.evaluate_set(model, StyleChoice(res.z, 1.0, f"neutral, draw {draw}"), items)[0]["model"]
+    every = neutral_clips(lines)
+    print(f"{len(lines)} neutral held-out lines outside the dev sets, {len(every)} closures; held-out TTS quick set, "
+          f"{len(items)} clips")
+
+    def run(label: str, clips: list) -> float:
+        res = optimize_latent(model.face, clips)
+        t = eval_lipsync.evaluate_set(model, StyleChoice(res.z, 1.0, label), items)[0]["model"]
         p, r, f1 = eval_lipsync.Tally.prf(t.tp, t.fp, t.fn)
-        f1s.append(f1)
-        print(f"draw {draw}: |z| {np.linalg.norm(res.z):5.2f}  MSE {res.mse_zero:.4f} -> {res.mse_after:.4f}  "
+        print(f"{label}: |z| {np.linalg.norm(res.z):5.2f}  MSE {res.mse_zero:.4f} -> {res.mse_after:.4f}  "
               f"P {p:.3f} R {r:.3f} F1 {f1:.3f}", flush=True)
-    print(f"F1 mean {np.mean(f1s):.3f}, min {min(f1s):.3f}, max {max(f1s):.3f} over {args.draws} draws")
+        return f1
+
+    run(f"every closure ({len(every)} clips)", every)
+    f1s = [run(f"draw {d} of {args.clips}", [every[i] for i in np.random.default_rng(d).permutation(len(every))[:args.clips]])
+           for d in range(args.draws)]
+    print(f"draws of {args.clips}: F1 mean {np.mean(f1s):.3f}, min {min(f1s):.3f}, max {max(f1s):.3f} over {args.draws} draws")
 
 
 if __name__ == "__main__":

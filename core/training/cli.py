@@ -85,16 +85,21 @@ def face_normal_loss(scale: float) -> NormalLoss:
                       template_head.active_vertices(), scale)
 
 
-def neutral_clips(utts: list[Utterance], rng: np.random.Generator, n_clips: int = 24) -> list[Clip]:
-    """Short clips of held-out neutral lines, each centred on a lip closure (paper 3.1.2)."""
+def neutral_clips(utts: list[Utterance]) -> list[Clip]:
+    """A short clip centred on every lip closure of the held-out neutral lines (paper 3.1.2).
+
+    Every closure, not a draw: z barely changes the clips' MSE (0.048 to 0.047), so which clips are drawn
+    decides where it ends, and with it how often the lips close. Over 5 draws of 24 clips the bundled
+    networks scored held-out TTS quick-set F1 0.78-0.85 (langs 0.77-0.84); on every closure (435 clips of
+    103 lines) 0.858 (0.837), the same every run (docs/experiments.md, 2026-12-25)."""
     clips = []
-    for i in rng.permutation([i for i, u in enumerate(utts) if len(u.bilabial_times)])[:n_clips]:
-        u = utts[i]
-        centre = int(rng.choice(u.bilabial_times) * FPS)
-        t0 = max(0, min(u.n_frames - PRESET_CLIP_FRAMES, centre - PRESET_CLIP_FRAMES // 2))
-        n = min(PRESET_CLIP_FRAMES, u.n_frames - t0)
-        clips.append(slice_clip(torch.from_numpy(u.feats), torch.from_numpy(u.windows), t0,
-                                torch.from_numpy(u.offsets("face", t0, n))))
+    for u in utts:
+        for time_s in u.bilabial_times:
+            centre = int(time_s * FPS)
+            t0 = max(0, min(u.n_frames - PRESET_CLIP_FRAMES, centre - PRESET_CLIP_FRAMES // 2))
+            n = min(PRESET_CLIP_FRAMES, u.n_frames - t0)
+            clips.append(slice_clip(torch.from_numpy(u.feats), torch.from_numpy(u.windows), t0,
+                                    torch.from_numpy(u.offsets("face", t0, n))))
     return clips
 
 
@@ -151,7 +156,7 @@ def assemble(data: Corpus, face: CVAE, tongue: CVAE, m2r: FaceMesh2Rig, summary:
     model = Voice2FaceModel(face, tongue, m2r, tongue_m2r, data.stats, data.face_scale, data.tongue_scale,
                             template_head.fingerprint()).eval()
     pool = data.neutral_val or data.val
-    result = optimize_latent(face, neutral_clips(pool, np.random.default_rng(0)))
+    result = optimize_latent(face, neutral_clips(pool))
     model.presets["neutral"] = result.z
     summary["neutral_preset"] = {"clips_from": "neutral validation lines outside the dev sets" if data.neutral_val
                                  else "validation",
