@@ -424,8 +424,8 @@ def _version(name: str) -> str:
         spec = [REAL_CLIPS, ALIGN_SILPROB]
     elif name == "langs":
         index = CORPUS / "index.json"
-        spec = [hashlib.sha1(index.read_bytes()).hexdigest() if index.is_file() else "", corpus.LANGS_PER_LANGUAGE, corpus.LANGS_SEED,
-                "text"]
+        spec = [hashlib.sha1(index.read_bytes()).hexdigest() if index.is_file() else "",
+                corpus.LANGS_PER_LANGUAGE, corpus.LANGS_SEED, "text"]
     elif name == "voices":
         spec = [_version("langs"), VOICES_PER_LANGUAGE, VOICES_SEED, espeak.VARIANTS, corpus.ESPEAK_VOICES]
     elif name == "rates":

@@ -61,8 +61,10 @@ def main(argv: list[str] | None = None) -> None:
         return f1
 
     run(f"every closure ({len(every)} clips)", every)
-    f1s = [run(f"draw {d} of {args.clips}", [every[i] for i in np.random.default_rng(d).permutation(len(every))[:args.clips]])
-           for d in range(args.draws)]
+    f1s = []
+    for d in range(args.draws):
+        pick = np.random.default_rng(d).permutation(len(every))[:args.clips]
+        f1s.append(run(f"draw {d} of {args.clips}", [every[i] for i in pick]))
     print(f"draws of {args.clips}: F1 mean {np.mean(f1s):.3f}, min {min(f1s):.3f}, max {max(f1s):.3f} over {args.draws} draws")
 
 
