@@ -65,7 +65,9 @@ LIP_WEIGHT = 3.0  # the face cVAE's lip-gap distance against its mesh NLL. Whole
 LABIODENTAL_WEIGHT = 2.0  # what an /f v/ frame counts in the lip-gap loss: the bundle of a9832c0 closed the lips
 #                          on 11.5% of the langs set's /f v/ frames, /v/ heard as /b/ (on training voices too);
 #                          at 3, real English closure F1 fell to 0.791 (docs/experiments.md, 2026-12-25)
-PHONE_WEIGHT = 0.2  # the face cVAE's phone-head cross-entropy (about 1 nat) against its lip-gap term (about 1.1)
+PHONE_WEIGHT = 0.0  # the face cVAE's training-only phone head, off in the bundle: at 0.2 (its cross-entropy about
+#                   1 nat against the lip-gap term's 1.1) langs +0.015 and voices +0.016 over a run of the same
+#                   recipe without it, held-out TTS and real English no better (docs/experiments.md, 2026-12-25)
 GOLD_SHARE = 0.6  # of the face cVAE's batch frames: silver (its closures lagged and undershot) is 60% of
 #                   the corpus, and as it was, the gold closures came out as a slit
 
