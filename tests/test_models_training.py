@@ -298,12 +298,14 @@ def test_labiodental_frames_weigh_more_in_the_lip_gap_loss():
     """Closing the lips on an /f v/ frame costs labiodental_weight times what it costs elsewhere."""
     from dataclasses import replace
 
+    from voice2face.core.training.metrics import PHONE_CLASSES
     from voice2face.core.training.train import LipGapLoss, sample_batch
     loss = LipGapLoss(np.array([0]), np.array([1]))
     shut, open_ = torch.tensor([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0]]), torch.tensor([[0.0, 1.0, 0.0, 0.0, 0.0, 0.0]])
     assert float(loss(shut, open_, torch.tensor([3.0]))) == pytest.approx(3 * float(loss(shut, open_)), rel=1e-4)
     utts = synthetic_utterances(2)
-    utts = [replace(u, labiodental=np.arange(u.n_frames) % 5 == 0) for u in utts]
+    utts = [replace(u, phones=np.where(np.arange(u.n_frames) % 5 == 0, PHONE_CLASSES.index("v"), -1).astype(np.int8))
+            for u in utts]
     batch = sample_batch(utts, "face", np.random.default_rng(0), 8, 16, labiodental_weight=3.0)
     assert batch.lip_weights.shape == batch.targets.shape[:2]
     assert set(batch.lip_weights.unique().tolist()) == {1.0, 3.0}

@@ -18,11 +18,13 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 
 from ..runtime.models import CVAE, GOLD, FaceMesh2Rig
+from ..runtime.phones import LABIODENTALS
 from ..runtime.progress import Progress
 from .dataset import Utterance
 from .metrics import PHONE_CLASSES
 
 Log = Callable[[str], None]
+LABIODENTAL_IDS = [PHONE_CLASSES.index(p) for p in LABIODENTALS]
 NORMAL_STRIDE = 4  # frames of a batch apart whose vertex normals the normal loss compares
 
 
@@ -76,9 +78,8 @@ def sample_batch(utts: list[Utterance], target: str, rng: np.random.Generator, c
         wins.append(w - lo)
         tgts.append(u.offsets(target, t0, frames + 2))
         qual.append(u.quality)
-        lab = u.labiodental[t0:t0 + frames + 2] if u.labiodental is not None else np.zeros(frames + 2, bool)
-        lipw.append(np.where(lab, labiodental_weight, 1.0).astype(np.float32))
         phones.append(u.phones[t0:t0 + frames + 2] if u.phones is not None else np.full(frames + 2, -1, np.int8))
+        lipw.append(np.where(np.isin(phones[-1], LABIODENTAL_IDS), labiodental_weight, 1.0).astype(np.float32))
     n_bins = max(len(f) for f in feats)
     feats = [np.pad(f, ((0, n_bins - len(f)), (0, 0))) for f in feats]
     return Batch(torch.from_numpy(np.stack(feats)), torch.from_numpy(np.stack(wins)).long(),
