@@ -110,38 +110,6 @@ def test_cvae_training_loss_falls(tmp_path):
     assert np.mean(hist[-20:]) < 0.8 * np.mean(hist[:20])
 
 
-def test_phone_labels_are_the_segment_under_each_frame():
-    from voice2face.core.training.metrics import PHONE_CLASSES, phone_ids
-    ids = phone_ids([(0.0, 0.1, "pau"), (0.1, 0.2, "p"), (0.2, 0.3, "AA1")], 12)  # frames at 0, 1/30, ...
-    names = [PHONE_CLASSES[i] if i >= 0 else None for i in ids]
-    assert names == ["pau"] * 3 + ["p"] * 3 + ["aa"] * 3 + [None] * 3
-
-
-def test_phone_head_trains_beside_the_cvae_and_is_checkpointed_with_it(tmp_path):
-    """The phone head learns the frames' phones (its cross-entropy falls), saved in the cVAE's checkpoint."""
-    from voice2face.core.training.metrics import PHONE_CLASSES
-    from voice2face.core.training.train import cvae_losses, sample_batch
-    torch.manual_seed(0)
-    utts = synthetic_utterances()
-    for u in utts:  # a phone a function of the features under the frame, as the face is
-        u.phones = (u.face[:, 0] > 0).astype(np.int8) + (u.face[:, 1] > 0).astype(np.int8) * 2
-    cfg = CVAETrainConfig(steps=150, chunks=4, chunk_frames=8, lr=3e-3, phone_weight=1.0)
-    train_cvae(small_cvae(), utts, "face", cfg, ckpt_path=tmp_path / "phones.pt", log=lambda m: None)
-    state = torch.load(tmp_path / "phones.pt", weights_only=True)["model"]
-
-    def phone_loss(part: dict | None) -> float:
-        torch.manual_seed(1)
-        model, head = small_cvae(), torch.nn.Linear(32, len(PHONE_CLASSES))
-        if part is not None:
-            model.load_state_dict({k[6:]: v for k, v in part.items() if k.startswith("model.")})
-            head.load_state_dict({k[11:]: v for k, v in part.items() if k.startswith("phone_head.")})
-        batch = sample_batch(utts, "face", np.random.default_rng(2), 16, 8)
-        with torch.no_grad():
-            return float(cvae_losses(model.eval(), batch, cfg, None, phone_head=head)["phone"])
-
-    assert phone_loss(state) < 0.5 * phone_loss(None)
-
-
 KILLED_RUN = """
 import sys
 import torch
@@ -298,14 +266,12 @@ def test_labiodental_frames_weigh_more_in_the_lip_gap_loss():
     """Closing the lips on an /f v/ frame costs labiodental_weight times what it costs elsewhere."""
     from dataclasses import replace
 
-    from voice2face.core.training.metrics import PHONE_CLASSES
     from voice2face.core.training.train import LipGapLoss, sample_batch
     loss = LipGapLoss(np.array([0]), np.array([1]))
     shut, open_ = torch.tensor([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0]]), torch.tensor([[0.0, 1.0, 0.0, 0.0, 0.0, 0.0]])
     assert float(loss(shut, open_, torch.tensor([3.0]))) == pytest.approx(3 * float(loss(shut, open_)), rel=1e-4)
     utts = synthetic_utterances(2)
-    utts = [replace(u, phones=np.where(np.arange(u.n_frames) % 5 == 0, PHONE_CLASSES.index("v"), -1).astype(np.int8))
-            for u in utts]
+    utts = [replace(u, labiodental=np.arange(u.n_frames) % 5 == 0) for u in utts]
     batch = sample_batch(utts, "face", np.random.default_rng(0), 8, 16, labiodental_weight=3.0)
     assert batch.lip_weights.shape == batch.targets.shape[:2]
     assert set(batch.lip_weights.unique().tolist()) == {1.0, 3.0}

@@ -65,9 +65,6 @@ LIP_WEIGHT = 3.0  # the face cVAE's lip-gap distance against its mesh NLL. Whole
 LABIODENTAL_WEIGHT = 2.0  # what an /f v/ frame counts in the lip-gap loss: the bundle of a9832c0 closed the lips
 #                          on 11.5% of the langs set's /f v/ frames, /v/ heard as /b/ (on training voices too);
 #                          at 3, real English closure F1 fell to 0.791 (docs/experiments.md, 2026-12-25)
-PHONE_WEIGHT = 0.0  # the face cVAE's training-only phone head, off in the bundle: at 0.2 (its cross-entropy about
-#                   1 nat against the lip-gap term's 1.1) langs +0.015 and voices +0.016 over a run of the same
-#                   recipe without it, held-out TTS and real English no better (docs/experiments.md, 2026-12-25)
 GOLD_SHARE = 0.6  # of the face cVAE's batch frames: silver (its closures lagged and undershot) is 60% of
 #                   the corpus, and as it was, the gold closures came out as a slit
 
@@ -213,8 +210,6 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--lip-weight", type=float, default=LIP_WEIGHT, help="weight of the face cVAE's lip-gap loss")
     ap.add_argument("--labiodental-weight", type=float, default=LABIODENTAL_WEIGHT,
                     help="what an /f v/ frame counts in the face cVAE's lip-gap loss (1: as any frame)")
-    ap.add_argument("--phone-weight", type=float, default=PHONE_WEIGHT,
-                    help="weight of the face cVAE's training-only phone head (0: none)")
     ap.add_argument("--kl-weight", type=float, default=CVAETrainConfig.kl_weight,
                     help="weight per nat of the face cVAE's KL term")
     ap.add_argument("--gold-share", type=float, default=GOLD_SHARE,
@@ -244,7 +239,7 @@ def main(argv: list[str] | None = None) -> None:
     log(f"loaded {len(data.train)} training and {len(data.val)} held-out utterances")
     face_cfg = CVAETrainConfig(steps=args.face_steps, chunks=FACE_CHUNKS, seed=args.seed, lip_weight=args.lip_weight,
                                labiodental_weight=args.labiodental_weight, kl_weight=args.kl_weight,
-                               phone_weight=args.phone_weight, gold_share=batch_gold_share(args.gold_share, data.train))
+                               gold_share=batch_gold_share(args.gold_share, data.train))
     tongue_cfg = CVAETrainConfig(steps=args.tongue_steps, seed=args.seed)
     m2r_cfg = Mesh2RigTrainConfig(steps=args.m2r_steps, sigma=args.sigma, seed=args.seed)
     face, tongue, m2r, summary = train_networks(data, args.work / "checkpoints", args.front_end, face_cfg,

@@ -16,7 +16,7 @@ from ..runtime import audio, features, speech_encoder
 from ..runtime.files import write_atomic
 from ..runtime.inference import raw_speech_inputs
 from ..runtime.models import GOLD, CVAEConfig
-from ..runtime.phones import BILABIALS
+from ..runtime.phones import BILABIALS, LABIODENTALS
 from . import metrics
 
 QUALITY = {"gold": 0, "silver": 1}
@@ -33,7 +33,7 @@ class Utterance:
     face_rig: np.ndarray          # (n_frames, P) rig curves (for silver: degraded, mesh use only)
     tongue_rig: np.ndarray | None  # (n_frames, Pt), None where the utterance has no tongue
     bilabial_times: np.ndarray     # centres (s) of the utterance's /p b m/ segments
-    phones: np.ndarray | None = None  # (n_frames,) int8 index in metrics.PHONE_CLASSES, -1 unlabelled (None: none known)
+    labiodental: np.ndarray | None = None  # (n_frames,) bool: frame inside an /f v/ segment (None: none known)
     face: np.ndarray | None = None    # (n_frames, D) normalized face offsets where stored; else see `offsets`
     tongue: np.ndarray | None = None  # (n_frames, Dt) normalized tongue offsets, set by `load_corpus`
     face_scale: float = 1.0           # divides the face offsets computed from face_rig (`load_corpus` sets it)
@@ -129,7 +129,7 @@ def load_utterance(npz_path: Path, cfg: CVAEConfig) -> Utterance:
         feats=feats.astype(np.float32), windows=windows,
         face_rig=face_rig, tongue_rig=data["tongue"].astype(np.float32) if has_tongue else None,
         bilabial_times=np.array([(s + e) / 2 for s, e, p in segments if p in BILABIALS]),
-        phones=metrics.phone_ids(segments, n),
+        labiodental=metrics.phone_frames(segments, n, LABIODENTALS),
     )
 
 

@@ -7,9 +7,7 @@ import numpy as np
 
 from ..head import channels, rig
 from ..head.template_head import active_vertices, template_head
-from ..runtime.phones import BILABIALS, PHONE_NAMES, is_silence, normalize
-
-PHONE_CLASSES = ("pau", *sorted(PHONE_NAMES))  # what the face cVAE's phone head tells apart
+from ..runtime.phones import BILABIALS, is_silence
 
 CLOSED_GAP_M = 0.001  # lips closer than 1 mm count as closed
 REST_TOLERANCE = 0.05  # every rig value within this of 0 counts as the rest pose
@@ -53,16 +51,6 @@ def phone_frames(phones: list[tuple[float, float, str]], n_frames: int, names: f
         if phone in names:
             inside |= (t >= start) & (t < end)
     return inside
-
-
-def phone_ids(phones: list[tuple[float, float, str]], n_frames: int) -> np.ndarray:
-    """Per 30 fps frame: the index in PHONE_CLASSES of the segment it lies in (silence "pau"), -1 outside
-    every segment."""
-    t = np.arange(n_frames) / channels.FPS
-    ids = np.full(n_frames, -1, np.int8)
-    for start, end, phone in phones:
-        ids[(t >= start) & (t < end)] = PHONE_CLASSES.index(normalize(phone))
-    return ids
 
 
 def frame_labels(phones: list[tuple[float, float, str]], n_frames: int) -> tuple[np.ndarray, np.ndarray]:

@@ -18,13 +18,10 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 
 from ..runtime.models import CVAE, GOLD, FaceMesh2Rig
-from ..runtime.phones import LABIODENTALS
 from ..runtime.progress import Progress
 from .dataset import Utterance
-from .metrics import PHONE_CLASSES
 
 Log = Callable[[str], None]
-LABIODENTAL_IDS = [PHONE_CLASSES.index(p) for p in LABIODENTALS]
 NORMAL_STRIDE = 4  # frames of a batch apart whose vertex normals the normal loss compares
 
 
@@ -39,7 +36,6 @@ class CVAETrainConfig:
     lip_weight: float = 0.0     # lip-gap loss (`LipGapLoss`); the face cVAE trains with LIP_WEIGHT
     labiodental_weight: float = 1.0  # what an /f v/ frame counts in the lip-gap loss, against 1 for the others
     gold_share: float | None = None  # share of gold frames per batch (None: as the corpus has them)
-    phone_weight: float = 0.0   # weight of the training-only phone head's cross-entropy (`cvae_losses`)
     checkpoint_s: float = 120.0
     observation_var: float = 0.5  # fixed variance of the Gaussian likelihood (Eq. 4), normalized units
     seed: int = 0
@@ -52,7 +48,6 @@ class Batch:
     targets: torch.Tensor  # (U, L + 2, D) normalized offsets of frames t0 .. t0+L+1
     quality: torch.Tensor  # (U,)
     lip_weights: torch.Tensor  # (U, L + 2) each target frame's weight in the lip-gap loss
-    phones: torch.Tensor   # (U, L + 2) each target frame's phone (metrics.PHONE_CLASSES), -1 unlabelled
 
 
 def sample_batch(utts: list[Utterance], target: str, rng: np.random.Generator, chunks: int, frames: int,
@@ -68,7 +63,7 @@ def sample_batch(utts: list[Utterance], target: str, rng: np.random.Generator, c
             raise ValueError("gold_share needs both gold and silver utterances")
         weights = np.where(gold, gold_share / weights[gold].sum(), (1 - gold_share) / weights[~gold].sum()) * weights
     picks = rng.choice(len(usable), size=chunks, p=weights / weights.sum())
-    feats, wins, tgts, qual, lipw, phones = [], [], [], [], [], []
+    feats, wins, tgts, qual, lipw = [], [], [], [], []
     for i in picks:
         u = usable[i]
         t0 = int(rng.integers(0, u.n_frames - frames - 1))
@@ -78,13 +73,12 @@ def sample_batch(utts: list[Utterance], target: str, rng: np.random.Generator, c
         wins.append(w - lo)
         tgts.append(u.offsets(target, t0, frames + 2))
         qual.append(u.quality)
-        phones.append(u.phones[t0:t0 + frames + 2] if u.phones is not None else np.full(frames + 2, -1, np.int8))
-        lipw.append(np.where(np.isin(phones[-1], LABIODENTAL_IDS), labiodental_weight, 1.0).astype(np.float32))
+        lab = u.labiodental[t0:t0 + frames + 2] if u.labiodental is not None else np.zeros(frames + 2, bool)
+        lipw.append(np.where(lab, labiodental_weight, 1.0).astype(np.float32))
     n_bins = max(len(f) for f in feats)
     feats = [np.pad(f, ((0, n_bins - len(f)), (0, 0))) for f in feats]
     return Batch(torch.from_numpy(np.stack(feats)), torch.from_numpy(np.stack(wins)).long(),
-                 torch.from_numpy(np.stack(tgts)), torch.tensor(qual), torch.from_numpy(np.stack(lipw)),
-                 torch.from_numpy(np.stack(phones)).long())
+                 torch.from_numpy(np.stack(tgts)), torch.tensor(qual), torch.from_numpy(np.stack(lipw)))
 
 
 def fan_triangles(indices: np.ndarray, counts: np.ndarray) -> np.ndarray:
@@ -150,8 +144,7 @@ class LipGapLoss:
 
 
 def cvae_losses(model: CVAE, batch: Batch, cfg: CVAETrainConfig, normal_loss: NormalLoss | None,
-                lip_loss: LipGapLoss | None = None, phone_head: torch.nn.Module | None = None
-                ) -> dict[str, torch.Tensor]:
+                lip_loss: LipGapLoss | None = None) -> dict[str, torch.Tensor]:
     """Eq. 4-7, with one z per chunk: the per-frame posteriors (each from frame t's pose and audio
     context) averaged over the chunk, as a style preset's z is held over a whole line.
 
@@ -164,10 +157,6 @@ def cvae_losses(model: CVAE, batch: Batch, cfg: CVAETrainConfig, normal_loss: No
     precision 0.85, recall 0.33), as did a 5x KL weight (0.64): what z holds of a chunk helps.
 
     Since z is the chunk's, each frame is predicted once, as inference does (`CVAE.decode_windows`).
-
-    With a phone head, the decoder's hidden features of each frame also have to tell its phone apart
-    (cross-entropy, training only: the head is not part of the bundle). The mesh losses barely price
-    a one-frame /p/ before /f/ or a /v/ heard as /b/; a phone label names them.
     """
     u, rows = batch.windows.shape[:2]
     n = rows - 4
@@ -178,8 +167,7 @@ def cvae_losses(model: CVAE, batch: Batch, cfg: CVAETrainConfig, normal_loss: No
     pose = batch.targets[:, :n].flatten(0, 1)
     mu, logvar = (x.reshape(u, n, -1).mean(1) for x in model.encode_codes(enc_ctx, pose))  # (U, Z)
     z = mu + torch.randn_like(mu) * (0.5 * logvar).exp()
-    hidden = model.decode_windows(w, model.condition(z, batch.quality)).flatten(0, 1)  # (U*(L+2), fc_hidden)
-    pred = model.dec_out(hidden)
+    pred = model.dec_out(model.decode_windows(w, model.condition(z, batch.quality))).flatten(0, 1)  # (U*(L+2), D)
     tgt = batch.targets.flatten(0, 1)
     mse = ((pred - tgt) ** 2).mean()
     out = {
@@ -194,9 +182,6 @@ def cvae_losses(model: CVAE, batch: Batch, cfg: CVAETrainConfig, normal_loss: No
     out["lip"] = lip_loss(pred, tgt, batch.lip_weights.flatten()) if lip_loss is not None else torch.zeros(())
     out["loss"] = (out["nll"] + cfg.kl_weight * out["kl"] + cfg.normal_weight * out["normal"]
                    + cfg.lip_weight * out["lip"])
-    if phone_head is not None:
-        out["phone"] = torch.nn.functional.cross_entropy(phone_head(hidden), batch.phones.flatten(), ignore_index=-1)
-        out["loss"] = out["loss"] + cfg.phone_weight * out["phone"]
     return out
 
 
@@ -225,16 +210,14 @@ def _parallel(module: torch.nn.Module) -> torch.nn.Module:
 
 class _CVAEObjective(torch.nn.Module):
     """`cvae_losses` as a forward: DDP only averages gradients of work done inside its module's forward,
-    and cvae_losses calls the cVAE's parts, never CVAE.forward. It holds what trains: the cVAE and, with
-    a phone weight, the phone head, so both are optimized and checkpointed together."""
+    and cvae_losses calls the cVAE's parts, never CVAE.forward."""
 
-    def __init__(self, model: CVAE, phone_weight: float):
+    def __init__(self, model: CVAE):
         super().__init__()
         self.model = model
-        self.phone_head = (torch.nn.Linear(model.cfg.fc_hidden, len(PHONE_CLASSES)) if phone_weight > 0 else None)
 
     def forward(self, *args: Any) -> dict[str, torch.Tensor]:
-        return cvae_losses(self.model, *args, phone_head=self.phone_head)
+        return cvae_losses(self.model, *args)
 
 
 class Checkpoint:
@@ -322,10 +305,8 @@ def train_cvae(model: CVAE, utts: list[Utterance], target: str, cfg: CVAETrainCo
     rank 0 logs and checkpoints, and the history is this rank's own loss.
     """
     utts = [u for u in utts if u.has(target)]
-    trained = _CVAEObjective(model, cfg.phone_weight)
-    saved = trained if trained.phone_head is not None else model  # without a head, the checkpoints of before
-    rng, opt, ckpt, start = _start_or_resume(saved, cfg.lr, cfg.seed, ckpt_path, cfg.checkpoint_s)
-    objective = _parallel(trained)
+    rng, opt, ckpt, start = _start_or_resume(model, cfg.lr, cfg.seed, ckpt_path, cfg.checkpoint_s)
+    objective = _parallel(_CVAEObjective(model))
     progress = Progress(name, cfg.steps, start, _rank0(log))
     history: list[float] = []
     model.train()
@@ -335,11 +316,11 @@ def train_cvae(model: CVAE, utts: list[Utterance], target: str, cfg: CVAETrainCo
         losses = objective(batch, cfg, normal_loss, lip_loss)
         opt.zero_grad()
         losses["loss"].backward()
-        torch.nn.utils.clip_grad_norm_(trained.parameters(), 5.0)
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
         opt.step()
         history.append(float(losses["loss"].detach()))
         progress.update(step + 1, {k: float(v.detach()) for k, v in losses.items()})
-        ckpt.maybe_save(saved, opt, step + 1, _rng_state(rng), force=step + 1 == cfg.steps)
+        ckpt.maybe_save(model, opt, step + 1, _rng_state(rng), force=step + 1 == cfg.steps)
     model.eval()
     return history
 
